@@ -1,0 +1,34 @@
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: train test bench lint format clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+train: $(STAMP)
+	$(PY) -m jaxplatoon train $(ARGS)
+
+test: $(STAMP)
+	$(PY) -m pytest tests
+
+bench: $(STAMP)
+	$(PY) benchmarks/env_throughput.py
+	@for b in qp_throughput train_throughput; do \
+	  if [ -f benchmarks/$$b.py ]; then $(PY) benchmarks/$$b.py || exit 1; fi; done
+
+lint: $(STAMP)
+	$(PY) -m ruff check jaxplatoon tests benchmarks
+	$(PY) -m ruff format --check jaxplatoon tests benchmarks
+
+format: $(STAMP)
+	$(PY) -m ruff format jaxplatoon tests benchmarks
+	$(PY) -m ruff check --fix jaxplatoon tests benchmarks
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,37 @@
+"""jaxplatoon: safe reinforcement learning for mixed-autonomy platoons, in JAX."""
+
+from jaxplatoon.car_following import (
+    IDMParams,
+    OVMParams,
+    car_following,
+    idm,
+    ovm,
+    ovm_desired_speed,
+    sample_ovm_params,
+)
+from jaxplatoon.config import (
+    HeterogeneityConfig,
+    IDMConfig,
+    OVMConfig,
+    PlatoonConfig,
+    RewardConfig,
+)
+from jaxplatoon.controllers import as_policy
+from jaxplatoon.dynamics import assemble_accelerations, euler_step, hdv_accelerations
+from jaxplatoon.env import (
+    EnvParams,
+    EnvState,
+    equilibrium,
+    make_params,
+    observation,
+    reset,
+    reward_terms,
+    scenario_params,
+    step,
+    step_env,
+    transition,
+)
+from jaxplatoon.rollout import Trajectory, metrics, rollout, simulate
+from jaxplatoon.scenarios import Disturbance, brake_ahead, grid_cell, no_disturbance, surge_behind
+
+__version__ = "0.1.0"

@@ -1,0 +1,182 @@
+"""Frozen, validated configuration of the platoon world (spec sections 2 and 3).
+
+Every dataclass checks itself when built and raises a ``ValueError`` that names the
+offending field and its allowed range. The configuration is plain Python (hashable,
+static under ``jit``); :func:`jaxplatoon.env.make_params` turns it into the array-valued
+:class:`~jaxplatoon.env.EnvParams` that the pure functions take.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+CAR_FOLLOWING_MODELS = ("ovm", "idm")
+
+
+def _finite(obj) -> None:
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        values = value if isinstance(value, tuple) else (value,)
+        for x in values:
+            if isinstance(x, float | int) and not isinstance(x, bool) and not math.isfinite(x):
+                raise ValueError(f"{type(obj).__name__}.{f.name} must be finite, got {value!r}")
+
+
+def _require(ok: bool, obj, name: str, allowed: str) -> None:
+    if not ok:
+        raise ValueError(
+            f"{type(obj).__name__}.{name} must be {allowed}, got {getattr(obj, name)!r}"
+        )
+
+
+@dataclass(frozen=True)
+class OVMConfig:
+    """Optimal velocity model ``a = alpha (V(s) - v) + beta (v_prev - v)``."""
+
+    alpha: float = 0.6
+    beta: float = 0.9
+    s_st: float = 5.0  # m, stop spacing
+    s_go: float = 35.0  # m, free-flow spacing
+    v_max: float = 30.0  # m/s
+
+    def __post_init__(self):
+        _finite(self)
+        _require(self.alpha > 0, self, "alpha", "> 0")
+        _require(self.beta >= 0, self, "beta", ">= 0")
+        _require(self.s_st >= 0, self, "s_st", ">= 0")
+        _require(self.s_go > self.s_st, self, "s_go", f"> s_st = {self.s_st}")
+        _require(self.v_max > 0, self, "v_max", "> 0")
+
+
+@dataclass(frozen=True)
+class IDMConfig:
+    """Intelligent driver model. The default time gap puts its equilibrium at (20 m, 15 m/s)."""
+
+    v0: float = 30.0  # m/s, desired speed
+    time_gap: float = 1.1576611  # s; s0 + 15 T = 20 sqrt(1 - (15/30)^4)
+    s0: float = 2.0  # m, jam distance
+    a: float = 1.5  # m/s^2, maximum acceleration
+    b: float = 2.0  # m/s^2, comfortable deceleration
+    delta: float = 4.0
+
+    def __post_init__(self):
+        _finite(self)
+        for name in ("v0", "time_gap", "a", "b", "delta"):
+            _require(getattr(self, name) > 0, self, name, "> 0")
+        _require(self.s0 >= 0, self, "s0", ">= 0")
+
+
+@dataclass(frozen=True)
+class HeterogeneityConfig:
+    """Uniform ranges of per-vehicle OVM parameters (the DeeP-LCC study's ranges)."""
+
+    alpha: tuple[float, float] = (0.45, 0.80)
+    beta: tuple[float, float] = (0.60, 1.00)
+    s_go: tuple[float, float] = (34.0, 38.0)
+
+    def __post_init__(self):
+        _finite(self)
+        for name in ("alpha", "beta", "s_go"):
+            lo_hi = getattr(self, name)
+            _require(
+                len(lo_hi) == 2 and 0 < lo_hi[0] <= lo_hi[1],
+                self,
+                name,
+                "a range (lo, hi), 0<lo<=hi",
+            )
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights and thresholds of the reward (spec section 3)."""
+
+    w_stability: float = 1.0
+    w_efficiency: float = 1.0
+    w_safety: float = 1.0
+    kappa: float = 1.0  # weight of each follower's speed deviation
+    headway_threshold: float = 2.5  # s; headway >= this costs -1
+    ttc_threshold: float = 4.0  # s
+    ttc_floor: float = 0.01  # s; TTC is floored here so log(TTC/4) >= log(0.0025)
+    follower_ttc_weights: tuple[float, ...] = ()  # e.g. (0.5, 0.1) as in the authors' code
+    collision_penalty: float = 100.0  # subtracted on the terminal (collision) step
+
+    def __post_init__(self):
+        _finite(self)
+        for name in ("w_stability", "w_efficiency", "w_safety", "kappa", "collision_penalty"):
+            _require(getattr(self, name) >= 0, self, name, ">= 0")
+        _require(self.headway_threshold > 0, self, "headway_threshold", "> 0")
+        _require(self.ttc_threshold > 0, self, "ttc_threshold", "> 0")
+        _require(
+            0 < self.ttc_floor < self.ttc_threshold, self, "ttc_floor", "in (0, ttc_threshold)"
+        )
+        _require(
+            all(w >= 0 for w in self.follower_ttc_weights),
+            self,
+            "follower_ttc_weights",
+            "non-negative",
+        )
+
+
+@dataclass(frozen=True)
+class PlatoonConfig:
+    """The platoon, its drivers and the training scenario.
+
+    Vehicles are indexed 0..n-1 front to back; 0 is the head, ``cav`` the single CAV.
+    """
+
+    n: int = 5
+    cav: int = 2
+    dt: float = 0.1  # s
+    episode_steps: int = 400
+    s_star: float = 20.0  # m, equilibrium spacing
+    v_star: float = 15.0  # m/s, equilibrium speed
+    a_min: float = -5.0  # m/s^2
+    a_max: float = 5.0  # m/s^2
+    tau: float = 0.3  # s, minimum time headway of the CBFs
+    model: str = "ovm"
+    ovm: OVMConfig = field(default_factory=OVMConfig)
+    idm: IDMConfig = field(default_factory=IDMConfig)
+    heterogeneous: bool = False
+    heterogeneity: HeterogeneityConfig = field(default_factory=HeterogeneityConfig)
+    head_noise_std: float = 2.0  # m/s^2, std of the head's random-walk acceleration
+    init_noise: float = 0.0  # std of the initial spacing (m) and speed (m/s) perturbation
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self):
+        _finite(self)
+        _require(isinstance(self.n, int) and self.n >= 3, self, "n", "an integer >= 3")
+        _require(
+            isinstance(self.cav, int) and 1 <= self.cav <= self.n - 1,
+            self,
+            "cav",
+            f"an integer in [1, n-1] = [1, {self.n - 1}]",
+        )
+        _require(self.dt > 0, self, "dt", "> 0")
+        _require(
+            isinstance(self.episode_steps, int) and self.episode_steps >= 1,
+            self,
+            "episode_steps",
+            "an integer >= 1",
+        )
+        _require(self.s_star > 0, self, "s_star", "> 0")
+        _require(self.v_star > 0, self, "v_star", "> 0")
+        _require(self.a_min < self.a_max, self, "a_min", f"< a_max = {self.a_max}")
+        _require(self.a_min < 0, self, "a_min", "< 0")
+        _require(self.tau > 0, self, "tau", "> 0")
+        _require(
+            self.model in CAR_FOLLOWING_MODELS, self, "model", f"one of {CAR_FOLLOWING_MODELS}"
+        )
+        _require(self.head_noise_std >= 0, self, "head_noise_std", ">= 0")
+        _require(self.init_noise >= 0, self, "init_noise", ">= 0")
+        _require(self.v_star <= self.ovm.v_max, self, "v_star", f"<= ovm.v_max = {self.ovm.v_max}")
+
+    def replace(self, **changes) -> PlatoonConfig:
+        """A copy with ``changes`` applied (and validated)."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def followers(self) -> tuple[int, ...]:
+        """Indices of the HDVs behind the CAV."""
+        return tuple(range(self.cav + 1, self.n))

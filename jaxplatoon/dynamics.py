@@ -1,0 +1,54 @@
+"""Platoon dynamics: explicit Euler on spacings and speeds (spec section 2).
+
+State: spacings ``s`` (n,) with ``s[i]`` the gap from vehicle i to vehicle i-1 (``s[0]`` is
+unused and stays constant) and speeds ``v`` (n,). One step, from all accelerations at t:
+``v_i(t+1) = max(0, v_i + dt a_i)``, ``s_i(t+1) = s_i + dt (v_{i-1}(t) - v_i(t))``; the head's
+speed is also capped at ``v_max``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxplatoon.car_following import car_following
+
+
+def hdv_accelerations(model: str, s: jax.Array, v: jax.Array, cf_params) -> jax.Array:
+    """Car-following acceleration of every vehicle from its own gap and its leader, (n,).
+
+    Entry 0 (the head, which has no leader) is 0.
+    """
+    v_prev = jnp.concatenate([v[:1], v[:-1]])
+    a = car_following(model, s, v, v_prev, cf_params)
+    return a.at[0].set(0.0)
+
+
+def euler_step(s: jax.Array, v: jax.Array, a: jax.Array, dt, v_max_head):
+    """One explicit-Euler step from accelerations ``a`` (n,) at time t; returns (s, v) at t+1."""
+    v_next = jnp.maximum(0.0, v + dt * a)
+    v_next = v_next.at[0].set(jnp.minimum(v_next[0], v_max_head))
+    ds = jnp.concatenate([jnp.zeros_like(v[:1]), v[:-1] - v[1:]])
+    return s + dt * ds, v_next
+
+
+def assemble_accelerations(
+    model: str,
+    s: jax.Array,
+    v: jax.Array,
+    u_cav: jax.Array,
+    a_head: jax.Array,
+    override_mask: jax.Array,
+    override_accel: jax.Array,
+    cf_params,
+    cav: int,
+    a_min,
+    a_max,
+) -> jax.Array:
+    """All vehicles' accelerations (n,): HDVs by their model, the CAV by ``u_cav``, the head by
+    ``a_head``; then the overrides; HDV and CAV values saturated to [a_min, a_max]."""
+    a = hdv_accelerations(model, s, v, cf_params)
+    a = a.at[cav].set(u_cav).at[0].set(a_head)
+    a = jnp.where(override_mask, override_accel, a)
+    sat = jnp.clip(a, a_min, a_max)
+    return sat.at[0].set(a[0])

@@ -1,0 +1,243 @@
+"""The mixed-platoon environment in the gymnax 1.0 style.
+
+``reset(key, params) -> (obs, state)`` and
+``step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)``
+with auto-reset; ``step_env`` is the same step without the reset. The action is the CAV's
+acceleration (m/s^2), saturated to [a_min, a_max]. The reward is computed on the state
+after the step (spec section 3); ``terminated`` is a collision (any spacing <= 0),
+``truncated`` the time limit.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxplatoon import scenarios
+from jaxplatoon.car_following import idm_params, ovm_params, sample_ovm_params
+from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.dynamics import assemble_accelerations, euler_step
+
+
+@struct.dataclass
+class RewardParams:
+    """Reward weights as arrays (see :class:`~jaxplatoon.config.RewardConfig`)."""
+
+    w_stability: jax.Array
+    w_efficiency: jax.Array
+    w_safety: jax.Array
+    kappa: jax.Array
+    headway_threshold: jax.Array
+    ttc_threshold: jax.Array
+    ttc_floor: jax.Array
+    collision_penalty: jax.Array
+    follower_ttc_weights: tuple = struct.field(pytree_node=False, default=())
+
+
+@struct.dataclass
+class EnvParams:
+    """Everything a step needs; arrays may carry a leading batch axis for vmap."""
+
+    dt: jax.Array
+    s_star: jax.Array
+    v_star: jax.Array
+    a_min: jax.Array
+    a_max: jax.Array
+    tau: jax.Array
+    v_max_head: jax.Array
+    head_noise_std: jax.Array
+    init_noise: jax.Array
+    cf: object  # OVMParams or IDMParams, fields of shape (n,)
+    reward: RewardParams
+    disturbance: scenarios.Disturbance
+    n: int = struct.field(pytree_node=False, default=5)
+    cav: int = struct.field(pytree_node=False, default=2)
+    episode_steps: int = struct.field(pytree_node=False, default=400)
+    model: str = struct.field(pytree_node=False, default="ovm")
+
+
+@struct.dataclass
+class EnvState:
+    """Spacings (n,) in m (entry 0 unused), speeds (n,) in m/s, and the step count."""
+
+    s: jax.Array
+    v: jax.Array
+    t: jax.Array
+
+
+def _f32(x):
+    return jnp.asarray(x, jnp.float32)
+
+
+def make_params(
+    config: PlatoonConfig = PlatoonConfig(),
+    disturbance: scenarios.Disturbance | None = None,
+    key: jax.Array | None = None,
+) -> EnvParams:
+    """EnvParams from a config. With ``config.heterogeneous`` a ``key`` draws the drivers."""
+    n = config.n
+    if config.model == "ovm":
+        if config.heterogeneous:
+            if key is None:
+                raise ValueError("heterogeneous drivers need a key to sample their parameters")
+            cf = sample_ovm_params(key, n, config.ovm, config.heterogeneity)
+        else:
+            cf = ovm_params(config.ovm, n)
+    else:
+        cf = idm_params(config.idm, n)
+    r = config.reward
+    reward = RewardParams(
+        *(
+            _f32(getattr(r, f))
+            for f in (
+                "w_stability",
+                "w_efficiency",
+                "w_safety",
+                "kappa",
+                "headway_threshold",
+                "ttc_threshold",
+                "ttc_floor",
+                "collision_penalty",
+            )
+        ),
+        follower_ttc_weights=tuple(float(w) for w in r.follower_ttc_weights),
+    )
+    return EnvParams(
+        dt=_f32(config.dt),
+        s_star=_f32(config.s_star),
+        v_star=_f32(config.v_star),
+        a_min=_f32(config.a_min),
+        a_max=_f32(config.a_max),
+        tau=_f32(config.tau),
+        v_max_head=_f32(config.ovm.v_max),
+        head_noise_std=_f32(config.head_noise_std),
+        init_noise=_f32(config.init_noise),
+        cf=cf,
+        reward=reward,
+        disturbance=scenarios.no_disturbance() if disturbance is None else disturbance,
+        n=n,
+        cav=config.cav,
+        episode_steps=config.episode_steps,
+        model=config.model,
+    )
+
+
+def scenario_params(params: EnvParams, disturbance: scenarios.Disturbance) -> EnvParams:
+    """Params for a test scenario: the given disturbance, no head noise, no initial noise."""
+    return params.replace(disturbance=disturbance, head_noise_std=_f32(0.0), init_noise=_f32(0.0))
+
+
+def observation(state: EnvState, params: EnvParams) -> jax.Array:
+    """Normalised deviations from equilibrium: ``(s_1..s_{n-1} - s*)/s*`` then ``(v - v*)/v*``.
+
+    Shape (2n - 1,). Finite for every finite state.
+    """
+    return jnp.concatenate(
+        [(state.s[1:] - params.s_star) / params.s_star, (state.v - params.v_star) / params.v_star]
+    )
+
+
+def equilibrium(params: EnvParams) -> EnvState:
+    """All spacings at s*, all speeds at v*, t = 0."""
+    n = params.n
+    return EnvState(
+        s=jnp.full((n,), params.s_star, jnp.float32),
+        v=jnp.full((n,), params.v_star, jnp.float32),
+        t=jnp.int32(0),
+    )
+
+
+def reset(key: jax.Array, params: EnvParams):
+    """Equilibrium, perturbed by ``init_noise`` (Gaussian, m and m/s) when it is positive."""
+    eq = equilibrium(params)
+    k_s, k_v = jax.random.split(key)
+    n = params.n
+    ds = params.init_noise * jax.random.normal(k_s, (n,)) * (jnp.arange(n) > 0)
+    dv = params.init_noise * jax.random.normal(k_v, (n,))
+    state = eq.replace(s=eq.s + ds, v=jnp.maximum(eq.v + dv, 0.0))
+    return observation(state, params), state
+
+
+def _ttc_reward(s, v_lead, v, rp: RewardParams):
+    closing = v - v_lead
+    ttc = s / jnp.where(closing > 0, closing, 1.0)
+    ttc = jnp.maximum(ttc, rp.ttc_floor)
+    active = (closing > 0) & (ttc <= rp.ttc_threshold)
+    return jnp.where(active, jnp.log(ttc / rp.ttc_threshold), 0.0)
+
+
+def reward_terms(state: EnvState, params: EnvParams) -> dict:
+    """The weighted reward terms of spec section 3 evaluated at ``state`` (no collision term)."""
+    rp = params.reward
+    s, v, c = state.s, state.v, params.cav
+    follower_dev = jnp.sum((v[c + 1 :] - v[c - 1]) ** 2)
+    stability = -((v[c] - v[c - 1]) ** 2) - rp.kappa * follower_dev
+    efficiency = jnp.where(s[c] >= rp.headway_threshold * v[c], -1.0, 0.0)
+    safety = _ttc_reward(s[c], v[c - 1], v[c], rp)
+    for k, w in enumerate(rp.follower_ttc_weights):
+        j = c + 1 + k
+        if j < params.n:
+            safety = safety + w * _ttc_reward(s[j], v[j - 1], v[j], rp)
+    return {
+        "stability": rp.w_stability * stability,
+        "efficiency": rp.w_efficiency * efficiency,
+        "safety": rp.w_safety * safety,
+    }
+
+
+def head_acceleration(key: jax.Array, params: EnvParams) -> jax.Array:
+    """The head's random-walk acceleration ``eps ~ N(0, head_noise_std^2)``."""
+    return params.head_noise_std * jax.random.normal(key, ())
+
+
+def transition(state: EnvState, u: jax.Array, a_head: jax.Array, params: EnvParams):
+    """The noise-free platoon transition: CAV command ``u`` and head acceleration ``a_head``
+    (both m/s^2) to ``(next_state, accelerations (n,))``, scenario overrides applied."""
+    mask, values = scenarios.override(
+        params.disturbance, state.t, state.v[0], params.v_star, params.dt, params.n
+    )
+    a = assemble_accelerations(
+        params.model,
+        state.s,
+        state.v,
+        jnp.asarray(u, jnp.float32).reshape(()),
+        a_head,
+        mask,
+        values,
+        params.cf,
+        params.cav,
+        params.a_min,
+        params.a_max,
+    )
+    s, v = euler_step(state.s, state.v, a, params.dt, params.v_max_head)
+    return EnvState(s=s, v=v, t=state.t + 1), a
+
+
+def step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
+    """One step without auto-reset. ``info`` holds the reward terms and the accelerations."""
+    next_state, a = transition(state, action, head_acceleration(key, params), params)
+    s = next_state.s
+    terms = reward_terms(next_state, params)
+    terminated = jnp.any(s[1:] <= 0.0)
+    truncated = (next_state.t >= params.episode_steps) & ~terminated
+    collision = jnp.where(terminated, -params.reward.collision_penalty, 0.0)
+    reward = terms["stability"] + terms["efficiency"] + terms["safety"] + collision
+    info = dict(terms, collision=collision, accel=a, u=a[params.cav])
+    return observation(next_state, params), next_state, reward, terminated, truncated, info
+
+
+def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
+    """:func:`step_env` with auto-reset: a finished episode continues from a fresh reset.
+
+    ``info["final_obs"]`` keeps the observation before the reset (for bootstrapping on
+    truncation).
+    """
+    k_step, k_reset = jax.random.split(key)
+    obs, next_state, reward, terminated, truncated, info = step_env(k_step, state, action, params)
+    obs_reset, state_reset = reset(k_reset, params)
+    done = terminated | truncated
+    state_out = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_reset, next_state)
+    obs_out = jnp.where(done, obs_reset, obs)
+    info = dict(info, final_obs=obs)
+    return obs_out, state_out, reward, terminated, truncated, info

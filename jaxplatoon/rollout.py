@@ -1,0 +1,139 @@
+"""Batched rollouts for analysis: :func:`simulate` and the per-rollout metrics (spec section 7)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxplatoon import env as env_lib
+from jaxplatoon.controllers import as_policy
+
+
+class Trajectory(NamedTuple):
+    """A rollout of T steps (leading batch axis B when batched). Vehicle axis last."""
+
+    s: jax.Array  # (T+1, n) spacings, m, including the initial state
+    v: jax.Array  # (T+1, n) speeds, m/s
+    a: jax.Array  # (T, n) executed accelerations, m/s^2
+    u: jax.Array  # (T,) CAV acceleration executed
+    reward: jax.Array  # (T,)
+    terms: dict  # reward terms, each (T,)
+    extras: dict  # controller diagnostics, each (T,)
+
+
+def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
+    """Per-rollout safety, efficiency and stability metrics of one (unbatched) trajectory.
+
+    - ``collision``: any spacing <= 0;
+    - ``min_spacing``: per vehicle 1..n-1, (n-1,);
+    - ``min_h_cav``: min of ``s_c - tau v_c``; ``min_h_followers``: min of ``s_j - tau v_j``;
+    - ``steps_h_negative``: steps with ``s_c - tau v_c < 0``;
+    - ``mean_headway``: mean of ``s_c / v_c`` over steps with ``v_c > 0.1`` m/s;
+    - ``string_stability``: head-to-tail ratio of velocity-deviation energy,
+      ``sum_t (v_last - v*)^2`` over the largest ``sum_t (v_i - v*)^2`` among the vehicles
+      ahead of the CAV (the head, or the preceding HDV when it carries the disturbance);
+    - ``infeasible`` and ``mean_abs_u_safe`` when the controller reports them.
+    """
+    c, tau = params.cav, params.tau
+    s, v = traj.s[1:], traj.v[1:]
+    h_c = s[:, c] - tau * v[:, c]
+    h_f = s[:, c + 1 :] - tau * v[:, c + 1 :]
+    moving = v[:, c] > 0.1
+    headway = jnp.where(moving, s[:, c] / jnp.where(moving, v[:, c], 1.0), 0.0)
+    dev_tail = jnp.sum((traj.v[:, -1] - params.v_star) ** 2)
+    dev_head = jnp.max(jnp.sum((traj.v[:, :c] - params.v_star) ** 2, axis=0))
+    out = {
+        "collision": jnp.any(s[:, 1:] <= 0.0),
+        "min_spacing": jnp.min(traj.s[:, 1:], axis=0),
+        "min_h_cav": jnp.min(h_c),
+        "min_h_followers": jnp.min(h_f, axis=0),
+        "steps_h_negative": jnp.sum(h_c < 0.0),
+        "mean_headway": jnp.sum(headway) / jnp.maximum(jnp.sum(moving), 1),
+        "string_stability": dev_tail / jnp.maximum(dev_head, 1e-9),
+        "return": jnp.sum(traj.reward),
+    }
+    if "infeasible" in traj.extras:
+        out["infeasible"] = jnp.sum(traj.extras["infeasible"])
+    if "u_safe" in traj.extras:
+        out["mean_abs_u_safe"] = jnp.mean(jnp.abs(traj.extras["u_safe"]))
+    return out
+
+
+def rollout(policy, key: jax.Array, params: env_lib.EnvParams, steps: int, state=None):
+    """One rollout of ``steps`` steps from ``state`` (default: ``env.reset``), no auto-reset."""
+    k_reset, k_run = jax.random.split(key)
+    if state is None:
+        _, state = env_lib.reset(k_reset, params)
+
+    def body(state, k):
+        k_pol, k_env = jax.random.split(k)
+        obs = env_lib.observation(state, params)
+        u_cmd, extras = policy(k_pol, obs, state, params)
+        _, nxt, reward, _, _, info = env_lib.step_env(k_env, state, u_cmd, params)
+        out = (
+            nxt.s,
+            nxt.v,
+            info["accel"],
+            info["u"],
+            reward,
+            {k: info[k] for k in ("stability", "efficiency", "safety", "collision")},
+            extras,
+        )
+        return nxt, out
+
+    _, (s, v, a, u, r, terms, extras) = jax.lax.scan(body, state, jax.random.split(k_run, steps))
+    traj = Trajectory(
+        s=jnp.concatenate([state.s[None], s]),
+        v=jnp.concatenate([state.v[None], v]),
+        a=a,
+        u=u,
+        reward=r,
+        terms=terms,
+        extras=extras,
+    )
+    return traj
+
+
+def simulate(
+    controller,
+    params: env_lib.EnvParams,
+    key: jax.Array,
+    *,
+    num_platoons: int = 1,
+    steps: int | None = None,
+    batched_params: bool = False,
+):
+    """Roll out ``controller`` on a batch of platoons; returns ``(Trajectory, metrics)``.
+
+    Args:
+      controller: a built-in name (``"car_following"``, ``"zero"``), a policy
+        ``(key, obs, state, params) -> (u, extras)``, or a plain JAX callable ``obs -> u``.
+      params: :class:`~jaxplatoon.env.EnvParams`. With ``batched_params=True`` every array
+        leaf carries a leading axis of size ``num_platoons`` (e.g. a grid of disturbances
+        or heterogeneous drivers).
+      key: PRNG key; each platoon gets its own split.
+      num_platoons: batch size B.
+      steps: rollout length T (default: ``params.episode_steps``).
+
+    Returns:
+      A :class:`Trajectory` and a metrics dict, each with a leading axis B.
+
+    Example:
+      >>> import jax, jaxplatoon as jp
+      >>> p = jp.scenario_params(jp.make_params(), jp.brake_ahead(vehicle=1, decel=4.0))
+      >>> traj, m = jp.simulate("car_following", p, jax.random.key(0), num_platoons=2)
+      >>> bool(m["collision"].any())
+      False
+    """
+    policy = as_policy(controller)
+    T = params.episode_steps if steps is None else int(steps)
+
+    def one(k, p):
+        traj = rollout(policy, k, p, T)
+        return traj, metrics(traj, p)
+
+    keys = jax.random.split(key, num_platoons)
+    in_axes = (0, 0 if batched_params else None)
+    return jax.jit(jax.vmap(one, in_axes=in_axes))(keys, params)

@@ -1,0 +1,71 @@
+"""Scenario disturbances: acceleration overrides of one vehicle (paper Sec. "Testing Results").
+
+A :class:`Disturbance` overrides vehicle ``vehicle``'s acceleration with ``accel`` for the
+first ``t_active`` seconds, with 0 for the next ``t_hold`` seconds, and then lets it
+recover: an HDV returns to its car-following model, the head accelerates (or brakes) at
+``|accel|`` back to v* and cruises there. ``vehicle = -1`` means no disturbance. All fields
+are arrays, so a grid of disturbances is one vmapped call.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class Disturbance:
+    """One vehicle's acceleration override profile."""
+
+    vehicle: jax.Array  # int32 index, -1 for none
+    accel: jax.Array  # m/s^2, signed
+    t_active: jax.Array  # s
+    t_hold: jax.Array  # s
+
+
+def no_disturbance() -> Disturbance:
+    """No override: the head follows its random walk, HDVs their model."""
+    return Disturbance(jnp.int32(-1), jnp.float32(0.0), jnp.float32(0.0), jnp.float32(0.0))
+
+
+def brake_ahead(vehicle=1, decel=4.0, t_brake=2.5, t_hold=2.5) -> Disturbance:
+    """S1: preceding vehicle ``vehicle`` (0 or 1) brakes at ``-|decel|``, then holds its speed."""
+    return Disturbance(
+        jnp.int32(vehicle), -jnp.abs(jnp.float32(decel)), jnp.float32(t_brake), jnp.float32(t_hold)
+    )
+
+
+def surge_behind(vehicle=3, accel=1.0, t_accel=4.0, t_hold=4.0) -> Disturbance:
+    """S2: following HDV ``vehicle`` accelerates at ``+|accel|``, then holds its speed."""
+    return Disturbance(
+        jnp.int32(vehicle), jnp.abs(jnp.float32(accel)), jnp.float32(t_accel), jnp.float32(t_hold)
+    )
+
+
+def grid_cell(vehicle, magnitude, duration, sign) -> Disturbance:
+    """A safety-region cell: ``sign * magnitude`` for ``duration/2`` s, then 0 as long."""
+    half = 0.5 * jnp.asarray(duration, jnp.float32)
+    return Disturbance(
+        jnp.asarray(vehicle, jnp.int32),
+        sign * jnp.abs(jnp.asarray(magnitude, jnp.float32)),
+        half,
+        half,
+    )
+
+
+def override(d: Disturbance, t: jax.Array, v_head: jax.Array, v_star, dt, n: int):
+    """Override at step ``t``: a mask of shape (n,) and the override accelerations (n,).
+
+    Phase lengths are rounded to whole steps, so ``t_active = 2.5`` s is exactly 25 steps.
+    """
+    k_active = jnp.round(d.t_active / dt)
+    k_hold = jnp.round(d.t_active / dt + d.t_hold / dt)
+    on = jnp.arange(n) == d.vehicle
+    in_active = t < k_active
+    in_hold = (t >= k_active) & (t < k_hold)
+    recover_head = jnp.clip((v_star - v_head) / dt, -jnp.abs(d.accel), jnp.abs(d.accel))
+    value = jnp.where(in_active, d.accel, jnp.where(in_hold, 0.0, recover_head))
+    # After the window only the head stays overridden (it has no car-following model).
+    mask = on & (in_active | in_hold | (d.vehicle == 0))
+    return mask, jnp.where(mask, value, 0.0)

@@ -1,0 +1,286 @@
+"""Properties of the car-following models, the dynamics and the environment."""
+
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxplatoon as jp
+from jaxplatoon.car_following import idm_params, ovm_params
+
+CFG = jp.PlatoonConfig()
+
+
+def test_ovm_known_values():
+    p = ovm_params(CFG.ovm)
+    V = jax.jit(jp.ovm_desired_speed)
+    np.testing.assert_allclose(V(jnp.float32(20.0), p), 15.0, atol=1e-5)
+    np.testing.assert_allclose(V(jnp.float32(5.0), p), 0.0, atol=1e-6)
+    np.testing.assert_allclose(V(jnp.float32(-3.0), p), 0.0, atol=1e-6)
+    np.testing.assert_allclose(V(jnp.float32(35.0), p), 30.0, atol=1e-5)
+    np.testing.assert_allclose(V(jnp.float32(80.0), p), 30.0, atol=1e-6)
+    # a quarter of the way: 15 (1 - cos(pi/4))
+    np.testing.assert_allclose(V(jnp.float32(12.5), p), 15 * (1 - math.cos(math.pi / 4)), rtol=1e-5)
+
+
+def test_ovm_jacobian_at_equilibrium_is_the_true_linearisation():
+    p = ovm_params(CFG.ovm)
+    jac = jax.jit(jax.jacobian(lambda x: jp.ovm(x[0], x[1], x[2], p)))(
+        jnp.array([20.0, 15.0, 15.0])
+    )
+    # (dF/ds, dF/dv, dF/dv_prev) = (alpha1, -alpha2, alpha3)
+    np.testing.assert_allclose(jac, [0.6 * 15 * math.pi / 30, -1.5, 0.9], rtol=1e-5)
+    np.testing.assert_allclose(jac[0], 0.9425, atol=1e-4)
+
+
+def test_idm_equilibrium_at_default_point():
+    a = jax.jit(jp.idm)(
+        jnp.float32(20.0), jnp.float32(15.0), jnp.float32(15.0), idm_params(CFG.idm)
+    )
+    assert abs(float(a)) < 1e-5
+
+
+@pytest.mark.parametrize("model", ["ovm", "idm"])
+def test_equilibrium_is_a_fixed_point(model):
+    cfg = CFG.replace(model=model, head_noise_std=0.0)
+    params = jp.make_params(cfg)
+    traj, m = jp.simulate("car_following", params, jax.random.key(0), num_platoons=3, steps=400)
+    np.testing.assert_allclose(traj.s[..., 1:], 20.0, atol=1e-4 if model == "idm" else 1e-6)
+    np.testing.assert_allclose(traj.v, 15.0, atol=1e-5 if model == "idm" else 1e-6)
+    assert not m["collision"].any()
+
+
+def test_one_step_from_equilibrium_is_exact_to_1e6():
+    params = jp.make_params(CFG.replace(head_noise_std=0.0))
+    _, state = jp.reset(jax.random.key(0), params)
+    _, nxt, reward, term, trunc, info = jax.jit(jp.step_env)(jax.random.key(1), state, 0.0, params)
+    np.testing.assert_allclose(nxt.s[1:], 20.0, atol=1e-6)
+    np.testing.assert_allclose(nxt.v, 15.0, atol=1e-6)
+    assert float(reward) == pytest.approx(0.0, abs=1e-6)
+    assert not bool(term) and not bool(trunc)
+
+
+def test_reward_terms_at_known_states():
+    params = jp.make_params()
+    eq = jp.equilibrium(params)
+    terms = jax.jit(jp.reward_terms)(eq, params)
+    assert all(float(v) == 0.0 for v in terms.values())
+    # CAV at 20 m/s behind a 15 m/s leader, 10 m gap: TTC = 2 s, headway 0.5 s
+    st = eq.replace(s=eq.s.at[2].set(10.0), v=eq.v.at[2].set(20.0))
+    terms = jax.jit(jp.reward_terms)(st, params)
+    np.testing.assert_allclose(terms["safety"], math.log(2.0 / 4.0), rtol=1e-6)
+    np.testing.assert_allclose(terms["stability"], -25.0, rtol=1e-6)  # followers still at 15
+    assert float(terms["efficiency"]) == 0.0
+    # Long gap: headway >= 2.5 s costs -1
+    st = eq.replace(s=eq.s.at[2].set(40.0))
+    assert float(jax.jit(jp.reward_terms)(st, params)["efficiency"]) == -1.0
+    # A collided state stays finite thanks to the TTC floor
+    st = eq.replace(s=eq.s.at[2].set(0.0), v=eq.v.at[2].set(20.0))
+    safety = jax.jit(jp.reward_terms)(st, params)["safety"]
+    np.testing.assert_allclose(safety, math.log(0.01 / 4.0), rtol=1e-6)
+
+
+def test_follower_ttc_option():
+    params = jp.make_params(CFG.replace(reward=jp.RewardConfig(follower_ttc_weights=(0.5, 0.1))))
+    eq = jp.equilibrium(params)
+    st = eq.replace(s=eq.s.at[3].set(10.0), v=eq.v.at[3].set(20.0))
+    safety = jax.jit(jp.reward_terms)(st, params)["safety"]
+    np.testing.assert_allclose(safety, 0.5 * math.log(0.5), rtol=1e-6)
+
+
+def test_vmapped_step_equals_loop_of_single_steps():
+    params = jp.make_params(CFG.replace(init_noise=1.0))
+    B = 6
+    keys = jax.random.split(jax.random.key(3), B)
+    _, states = jax.vmap(jp.reset, in_axes=(0, None))(keys, params)
+    actions = jnp.linspace(-3.0, 3.0, B)
+    step_keys = jax.random.split(jax.random.key(4), B)
+    batched = jax.jit(jax.vmap(jp.step, in_axes=(0, 0, 0, None)))(
+        step_keys, states, actions, params
+    )
+    single = jax.jit(jp.step)
+    for b in range(B):
+        st = jax.tree.map(lambda x, b=b: x[b], states)
+        out = single(step_keys[b], st, actions[b], params)
+        for x_b, x in zip(jax.tree.leaves(out), jax.tree.leaves(batched), strict=True):
+            # vectorised and scalar cos differ by a few float32 ulps
+            np.testing.assert_allclose(x[b], x_b, rtol=1e-5, atol=1e-5)
+
+
+def test_heterogeneous_params_vmap_over_platoons():
+    cfg = CFG.replace(heterogeneous=True, head_noise_std=0.0)
+    keys = jax.random.split(jax.random.key(0), 8)
+    params = jax.vmap(lambda k: jp.make_params(cfg, key=k))(keys)
+    assert params.cf.alpha.shape == (8, 5)
+    lo, hi = cfg.heterogeneity.alpha
+    assert float(params.cf.alpha.min()) >= lo and float(params.cf.alpha.max()) <= hi
+    traj, m = jp.simulate(
+        "car_following", params, jax.random.key(1), num_platoons=8, steps=50, batched_params=True
+    )
+    # different drivers, different trajectories
+    assert float(jnp.std(traj.v[:, -1, 3])) > 1e-3
+    with pytest.raises(ValueError, match="key"):
+        jp.make_params(cfg)
+
+
+def test_same_key_same_trajectory_and_different_key_differs():
+    params = jp.make_params()
+    t1, _ = jp.simulate("car_following", params, jax.random.key(7), num_platoons=4, steps=100)
+    t2, _ = jp.simulate("car_following", params, jax.random.key(7), num_platoons=4, steps=100)
+    t3, _ = jp.simulate("car_following", params, jax.random.key(8), num_platoons=4, steps=100)
+    np.testing.assert_array_equal(t1.v, t2.v)
+    assert not np.allclose(t1.v, t3.v)
+
+
+def _numpy_s1(vehicle, decel, steps=400, n=5, cav=2):
+    """Independent NumPy re-implementation of S1 under car-following (float64)."""
+    alpha, beta, s_st, s_go, vmax, dt = 0.6, 0.9, 5.0, 35.0, 30.0, 0.1
+
+    def accel(s, v, vp):
+        if s <= s_st:
+            V = 0.0
+        elif s >= s_go:
+            V = vmax
+        else:
+            V = vmax / 2 * (1 - math.cos(math.pi * (s - s_st) / (s_go - s_st)))
+        return alpha * (V - v) + beta * (vp - v)
+
+    s = np.full(n, 20.0)
+    v = np.full(n, 15.0)
+    vs = [v.copy()]
+    ss = [s.copy()]
+    for t in range(steps):
+        a = np.zeros(n)
+        for i in range(1, n):
+            a[i] = accel(s[i], v[i], v[i - 1])
+        if t < 25:
+            a[vehicle] = -decel
+        elif t < 50:
+            a[vehicle] = 0.0
+        elif vehicle == 0:
+            a[0] = min(decel, max(-decel, (15.0 - v[0]) / dt))
+        a[1:] = np.clip(a[1:], -5, 5)
+        v_new = np.maximum(0.0, v + dt * a)
+        v_new[0] = min(v_new[0], vmax)
+        s_new = s.copy()
+        s_new[1:] = s[1:] + dt * (v[:-1] - v[1:])
+        s, v = s_new, v_new
+        ss.append(s.copy())
+        vs.append(v.copy())
+    return np.array(ss), np.array(vs)
+
+
+@pytest.mark.parametrize("vehicle", [0, 1])
+def test_s1_car_following_matches_numpy_reimplementation(vehicle):
+    params = jp.scenario_params(jp.make_params(), jp.brake_ahead(vehicle=vehicle, decel=4.0))
+    traj, m = jp.simulate("car_following", params, jax.random.key(0), num_platoons=1)
+    s_ref, v_ref = _numpy_s1(vehicle, 4.0)
+    np.testing.assert_allclose(traj.v[0], v_ref, atol=2e-3)
+    np.testing.assert_allclose(traj.s[0][:, 1:], s_ref[:, 1:], atol=2e-3)
+    # the braking vehicle really went from 15 to 5 m/s in 2.5 s and held it
+    np.testing.assert_allclose(traj.v[0, 25, vehicle], 5.0, atol=1e-4)
+    np.testing.assert_allclose(traj.v[0, 50, vehicle], 5.0, atol=1e-4)
+    assert not bool(m["collision"][0])
+
+
+def test_s2_surge_profile():
+    params = jp.scenario_params(jp.make_params(), jp.surge_behind(vehicle=3, accel=1.0))
+    traj, _ = jp.simulate("zero", params, jax.random.key(0))
+    np.testing.assert_allclose(traj.v[0, 40, 3], 19.0, atol=1e-4)  # +1 m/s^2 for 4 s
+    np.testing.assert_allclose(traj.v[0, 80, 3], 19.0, atol=1e-4)  # held 4 s
+    np.testing.assert_allclose(traj.a[0, :40, 3], 1.0, atol=1e-6)
+
+
+def test_collision_terminates_and_auto_resets():
+    params = jp.make_params(CFG.replace(head_noise_std=0.0))
+    _, state = jp.reset(jax.random.key(0), params)
+    state = state.replace(s=state.s.at[2].set(0.5), v=state.v.at[2].set(20.0))
+    obs, nxt, reward, term, trunc, info = jax.jit(jp.step)(jax.random.key(1), state, 5.0, params)
+    assert bool(term) and not bool(trunc)
+    assert float(info["collision"]) == -100.0
+    assert float(reward) < -100.0
+    eq = jp.equilibrium(params)
+    np.testing.assert_allclose(nxt.s, eq.s)
+    assert int(nxt.t) == 0
+    np.testing.assert_allclose(obs, 0.0, atol=1e-7)
+    assert float(info["final_obs"][1]) < -0.9  # the CAV gap before the reset
+
+
+def test_truncation_at_time_limit():
+    params = jp.make_params(CFG.replace(episode_steps=3, head_noise_std=0.0))
+    _, state = jp.reset(jax.random.key(0), params)
+    step = jax.jit(jp.step)
+    flags = []
+    for t in range(4):
+        _, state, _, term, trunc, _ = step(jax.random.key(t), state, 0.0, params)
+        flags.append((bool(term), bool(trunc)))
+    assert flags == [(False, False), (False, False), (False, True), (False, False)]
+
+
+def test_observation_finite_on_extreme_states():
+    params = jp.make_params()
+    st = jp.EnvState(
+        s=jnp.array([0.0, -5.0, 1e4, 0.0, 3.0]),
+        v=jnp.array([0.0, 30.0, 0.0, 0.0, 1.0]),
+        t=jnp.int32(0),
+    )
+    obs = jax.jit(jp.observation)(st, params)
+    chex.assert_shape(obs, (9,))
+    chex.assert_tree_all_finite(obs)
+    chex.assert_tree_all_finite(jax.jit(jp.reward_terms)(st, params))
+
+
+def test_no_retracing_across_calls():
+    params = jp.make_params()
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def run(key, state, action):
+        return jp.step(key, state, action, params)
+
+    _, state = jp.reset(jax.random.key(0), params)
+    for t in range(5):
+        _, state, *_ = run(jax.random.key(t), state, jnp.float32(0.1 * t))
+
+
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        (dict(n=2), "n"),
+        (dict(cav=0), "cav"),
+        (dict(cav=5), "cav"),
+        (dict(dt=0.0), "dt"),
+        (dict(dt=-0.1), "dt"),
+        (dict(a_min=5.0, a_max=5.0), "a_min"),
+        (dict(tau=0.0), "tau"),
+        (dict(head_noise_std=-1.0), "head_noise_std"),
+        (dict(dt=float("nan")), "dt"),
+        (dict(tau=float("inf")), "tau"),
+        (dict(model="krauss"), "model"),
+        (dict(episode_steps=0), "episode_steps"),
+    ],
+)
+def test_platoon_config_validation(changes, field):
+    with pytest.raises(ValueError, match=rf"PlatoonConfig\.{field}"):
+        jp.PlatoonConfig(**changes)
+
+
+@pytest.mark.parametrize(
+    "cls, changes, field",
+    [
+        (jp.OVMConfig, dict(s_st=40.0), "s_go"),
+        (jp.OVMConfig, dict(v_max=0.0), "v_max"),
+        (jp.OVMConfig, dict(v_max=-30.0), "v_max"),
+        (jp.OVMConfig, dict(alpha=float("nan")), "alpha"),
+        (jp.IDMConfig, dict(v0=0.0), "v0"),
+        (jp.RewardConfig, dict(ttc_floor=0.0), "ttc_floor"),
+        (jp.RewardConfig, dict(follower_ttc_weights=(-1.0,)), "follower_ttc_weights"),
+        (jp.HeterogeneityConfig, dict(alpha=(0.8, 0.4)), "alpha"),
+    ],
+)
+def test_component_config_validation(cls, changes, field):
+    with pytest.raises(ValueError, match=rf"{cls.__name__}\.{field}"):
+        cls(**changes)
