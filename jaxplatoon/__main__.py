@@ -1,0 +1,3 @@
+from jaxplatoon.cli import main
+
+raise SystemExit(main())
