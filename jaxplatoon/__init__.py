@@ -1,5 +1,6 @@
 """jaxplatoon: safe reinforcement learning for mixed-autonomy platoons, in JAX."""
 
+from jaxplatoon import cbf, qp
 from jaxplatoon.car_following import (
     IDMParams,
     OVMParams,
@@ -30,8 +31,11 @@ from jaxplatoon.env import (
     step,
     step_env,
     transition,
+    true_accelerations,
 )
+from jaxplatoon.qp import solve_qp
 from jaxplatoon.rollout import Trajectory, metrics, rollout, simulate
+from jaxplatoon.safety import SafetyInfo, safe_policy, safety_filter
 from jaxplatoon.scenarios import Disturbance, brake_ahead, grid_cell, no_disturbance, surge_behind
 
 __version__ = "0.1.0"

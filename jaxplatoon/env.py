@@ -214,6 +214,16 @@ def transition(state: EnvState, u: jax.Array, a_head: jax.Array, params: EnvPara
     return EnvState(s=s, v=v, t=state.t + 1), a
 
 
+def true_accelerations(state: EnvState, params: EnvParams) -> jax.Array:
+    """What every HDV will do at this step (model plus scenario override), (n,).
+
+    The CAV entry is 0 and the head's is its override or 0 (its noise is unpredictable).
+    This is the ``oracle`` estimate for the safety layer.
+    """
+    _, a = transition(state, 0.0, 0.0, params)
+    return a.at[params.cav].set(0.0)
+
+
 def step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
     """One step without auto-reset. ``info`` holds the reward terms and the accelerations."""
     next_state, a = transition(state, action, head_acceleration(key, params), params)

@@ -1,0 +1,190 @@
+"""CBF constraints of the safety layer in closed form (spec section 4, paper Sec. IV-C).
+
+Reduced-order candidates with minimum time headway tau:
+``h_c = s_c - tau v_c`` (CAV) and ``h_j = s_j - s_c - tau (v_j - v_c)`` (followers j > c).
+Lie derivatives with the estimated HDV accelerations ``F_hat``:
+``Lf h_c = v_{c-1} - v_c``, ``Lg h_c = -tau``,
+``Lf h_j = v_{j-1} - v_j - v_{c-1} + v_c - tau F_hat_j``, ``Lg h_j = tau``.
+
+The QP in ``w = (u_safe, sigma_{c+1..n-1})`` (paper eq. "safe QL"):
+``min u_safe^2 + sum_j b_j sigma_j^2`` subject to
+  CAV CBF (hard)      ``Lf h_c + Lg h_c (u_rl + u_safe) + k_c h_c >= 0``,
+  follower CBFs       ``Lf h_j + Lg h_j (u_rl + u_safe) + k_j h_j + sigma_j >= 0``,
+  feasibility (hard)  ``u_rl + u_safe <= F_hat_{c-1} + k_f (v_{c-1} - v_c - tau a_min)``,
+  actuator (hard)     ``a_min <= u_rl + u_safe <= a_max``,
+assembled as ``min 1/2 w'Qw + q'w s.t. G w <= h`` with rows in that order
+(CAV, followers..., feasibility, upper actuator, lower actuator).
+
+In the total action ``u = u_rl + u_safe`` the QP is one-dimensional: the optimal slacks are
+``sigma_j = max(0, -(c_j + tau u))`` with ``c_j = Lf h_j + k_j h_j``, leaving the convex
+piecewise quadratic ``(u - u_rl)^2 + sum_j b_j max(0, -(c_j + tau u))^2`` on the interval
+``[a_min, min(ub_cbf, ub_feas, a_max)]``; :func:`solve_exact` minimises it exactly.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class CBFGains:
+    """Positive CBF gains: ``k_cav`` (), ``k_followers`` (n_f,), ``k_feas`` ()."""
+
+    k_cav: jax.Array
+    k_followers: jax.Array
+    k_feas: jax.Array
+
+
+@struct.dataclass
+class CBFParams:
+    """Trainable raw parameters theta_cbf; :func:`gains` maps them to :class:`CBFGains`.
+
+    CBF gains ``k = (1/dt) sigmoid(raw)`` lie in (0, 1/dt], so ``k dt <= 1`` and the
+    discrete-time invariance ``h(t+1) >= (1 - k dt) h(t) >= 0`` holds; ``k_f = softplus(raw)``.
+    """
+
+    raw_cav: jax.Array
+    raw_followers: jax.Array
+    raw_feas: jax.Array
+
+
+def _logit(p):
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+def init_cbf_params(n_followers: int, dt: float = 0.1, k_cbf=1.0, k_feas=10.0) -> CBFParams:
+    """theta_cbf at the paper's initial gains {1, 1, ..., 10} (dt may be traced)."""
+    if isinstance(dt, int | float) and not 0 < k_cbf * dt <= 1:
+        raise ValueError(f"k_cbf must be in (0, 1/dt] = (0, {1 / dt}], got {k_cbf}")
+    if k_feas <= 0:
+        raise ValueError(f"k_feas must be > 0, got {k_feas}")
+    raw = _logit(jnp.clip(jnp.float32(k_cbf) * dt, 1e-6, 1 - 1e-6))
+    return CBFParams(
+        raw_cav=raw,
+        raw_followers=jnp.full((n_followers,), raw),
+        raw_feas=jnp.log(jnp.expm1(jnp.float32(k_feas))),
+    )
+
+
+def gains(theta: CBFParams, dt) -> CBFGains:
+    """The smooth reparameterisation theta_cbf -> positive gains."""
+    return CBFGains(
+        k_cav=jax.nn.sigmoid(theta.raw_cav) / dt,
+        k_followers=jax.nn.sigmoid(theta.raw_followers) / dt,
+        k_feas=jax.nn.softplus(theta.raw_feas),
+    )
+
+
+class CBFTerms(NamedTuple):
+    """Everything the QP needs, in the 1-D form (units m/s^2 unless noted)."""
+
+    h_cav: jax.Array  # m
+    h_followers: jax.Array  # (n_f,) m
+    ub_cbf: jax.Array  # CAV CBF upper bound on u
+    ub_feas: jax.Array  # feasibility upper bound on u
+    c_followers: jax.Array  # (n_f,) Lf h_j + k_j h_j, m/s
+    tau: jax.Array  # s
+    a_min: jax.Array
+    a_max: jax.Array
+
+
+def cbf_terms(
+    s, v, f_hat, k: CBFGains, cav: int, tau, a_min, a_max, followers: bool = True
+) -> CBFTerms:
+    """CBF values, Lie derivatives and bounds from one platoon state.
+
+    Args:
+      s, v: spacings and speeds, (n,). f_hat: estimated accelerations, (n,); entries
+        ``cav - 1`` (feasibility) and ``cav + 1 ..`` (followers) are read. k: gains.
+      followers: False drops the follower CBFs (the CAV-only filter, n_f = 0).
+    """
+    c = cav
+    if not followers:
+        s, v, f_hat = s[: c + 1], v[: c + 1], f_hat[: c + 1]
+        k = k.replace(k_followers=k.k_followers[:0])
+    h_cav = s[c] - tau * v[c]
+    lf_cav = v[c - 1] - v[c]
+    h_f = s[c + 1 :] - s[c] - tau * (v[c + 1 :] - v[c])
+    lf_f = v[c:-1] - v[c + 1 :] - v[c - 1] + v[c] - tau * f_hat[c + 1 :]
+    ub_cbf = (lf_cav + k.k_cav * h_cav) / tau
+    ub_feas = f_hat[c - 1] + k.k_feas * (v[c - 1] - v[c] - tau * a_min)
+    return CBFTerms(
+        h_cav=h_cav,
+        h_followers=h_f,
+        ub_cbf=ub_cbf,
+        ub_feas=ub_feas,
+        c_followers=lf_f + k.k_followers * h_f,
+        tau=jnp.asarray(tau, h_cav.dtype),
+        a_min=jnp.asarray(a_min, h_cav.dtype),
+        a_max=jnp.asarray(a_max, h_cav.dtype),
+    )
+
+
+def upper_bound(t: CBFTerms) -> jax.Array:
+    """The tightest hard upper bound on the total action u."""
+    return jnp.minimum(jnp.minimum(t.ub_cbf, t.ub_feas), t.a_max)
+
+
+def is_infeasible(t: CBFTerms) -> jax.Array:
+    """True when the hard upper bounds fall below a_min."""
+    return upper_bound(t) < t.a_min
+
+
+def qp_matrices(t: CBFTerms, u_rl, b=None):
+    """The generic QP ``(Q, q, G, h)`` in ``w = (u_safe, sigma)``, with m = 1 + n_f and
+    p = n_f + 4 rows (CAV, followers, feasibility, upper actuator, lower actuator)."""
+    nf = t.c_followers.shape[-1]
+    dtype = t.h_cav.dtype
+    b = jnp.ones((nf,), dtype) if b is None else jnp.asarray(b, dtype)
+    m = 1 + nf
+    Q = jnp.diag(jnp.concatenate([jnp.full((1,), 2.0, dtype), 2.0 * b]))
+    q = jnp.zeros((m,), dtype)
+    tau = t.tau
+    rows = [jnp.zeros((m,), dtype).at[0].set(tau)]  # tau u_safe <= tau (ub_cbf - u_rl)
+    rhs = [tau * (t.ub_cbf - u_rl)]
+    for j in range(nf):  # -tau u_safe - sigma_j <= c_j + tau u_rl
+        rows.append(jnp.zeros((m,), dtype).at[0].set(-tau).at[1 + j].set(-1.0))
+        rhs.append(t.c_followers[j] + tau * u_rl)
+    one = jnp.zeros((m,), dtype).at[0].set(1.0)
+    rows += [one, one, -one]
+    rhs += [t.ub_feas - u_rl, t.a_max - u_rl, u_rl - t.a_min]
+    return Q, q, jnp.stack(rows), jnp.stack(rhs)
+
+
+def slacks(t: CBFTerms, u) -> jax.Array:
+    """Optimal follower slacks for total action u: ``max(0, -(c_j + tau u))``, (n_f,)."""
+    return jnp.maximum(0.0, -(t.c_followers + t.tau * u))
+
+
+def objective(t: CBFTerms, u_rl, u, b=None) -> jax.Array:
+    """The QP objective with the slacks eliminated."""
+    sig = slacks(t, u)
+    b = jnp.ones_like(sig) if b is None else b
+    return (u - u_rl) ** 2 + jnp.sum(b * sig**2)
+
+
+def solve_exact(t: CBFTerms, u_rl, b=None) -> jax.Array:
+    """Exact minimiser u of the 1-D convex piecewise quadratic on [a_min, upper_bound].
+
+    For each set A of followers whose slack is active the stationary point is
+    ``u_A = (u_rl - tau sum_A b_j c_j) / (1 + tau^2 sum_A b_j)``; the true unconstrained
+    minimiser is one of them, and by convexity the constrained one is its clip to the
+    interval, so the best clipped candidate is exact. 2^n_f candidates, differentiable
+    through the selected one. Assumes a feasible interval (see :func:`is_infeasible`).
+    """
+    nf = t.c_followers.shape[-1]
+    b = jnp.ones((nf,), t.h_cav.dtype) if b is None else b
+    lo, hi = t.a_min, jnp.maximum(upper_bound(t), t.a_min)
+    masks = jnp.array([[(a >> j) & 1 for j in range(nf)] for a in range(2**nf)], t.h_cav.dtype)
+    if nf == 0:
+        masks = jnp.zeros((1, 0), t.h_cav.dtype)
+    num = u_rl - t.tau * (masks @ (b * t.c_followers))
+    den = 1.0 + t.tau**2 * (masks @ b)
+    cand = jnp.clip(num / den, lo, hi)
+    costs = jax.vmap(lambda u: objective(t, u_rl, u, b))(cand)
+    best = jnp.argmin(jax.lax.stop_gradient(costs))
+    return cand[best]

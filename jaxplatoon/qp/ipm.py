@@ -1,0 +1,317 @@
+"""A primal-dual interior-point method for small dense QPs, written for vmap.
+
+Solves ``min 1/2 x'Qx + q'x  s.t.  G x <= h`` with Q symmetric positive definite, x of a
+small fixed size m and p inequality constraints. Mehrotra predictor-corrector on the
+slack form ``G x + s = h, s >= 0, z >= 0``; each Newton step reduces to
+``(Q + G' diag(z/s) G) dx = r``, an m x m SPD system solved by an unrolled Cholesky
+factorisation. Every quantity is held as a Python list of scalars, so under ``vmap`` all
+arithmetic runs on per-entry (B,) vectors: no batched small matmuls, no LAPACK call.
+
+The loop is a ``lax.while_loop`` whose body performs ``unroll`` iterations; a lane that
+has converged (or whose step would leave the interior) is frozen, so iterating past
+convergence cannot drive s and z to zero, and the lowest-residual iterate is returned
+(float32 round-off can make late iterations worse). Steps go 95 % of the way to the
+boundary: at 99 % plain Mehrotra was seen to cycle between the two actuator bounds.
+
+Gradients: a ``jax.custom_vjp`` differentiates the KKT conditions at the solution
+(paper eq. "derivative of KKT"): with ``H = Q + G' diag(z/s) G`` and ``a = H^{-1} g``,
+``dL/dq = -a``, ``dL/dh = y`` with ``y = (z/s) * (G a)``, ``dL/dG = -(z a' + y x')`` and
+``dL/dQ = -(a x' + x a')/2``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+STEP_FRACTION = 0.95  # fraction of the step to the boundary
+
+
+class IPMInfo(NamedTuple):
+    """Solver status of one QP (batched under vmap)."""
+
+    converged: jax.Array  # bool
+    iterations: jax.Array  # int32
+    residual: jax.Array  # max of the scaled KKT residuals at exit
+    z: jax.Array  # (p,) multipliers
+    s: jax.Array  # (p,) slacks h - G x
+
+
+# ---- small dense linear algebra on lists of scalars -------------------------------------
+
+
+def _rows(A, m, k):
+    return [[A[i, j] for j in range(k)] for i in range(m)]
+
+
+def _matvec(A, x):
+    return [sum(a * xi for a, xi in zip(row, x, strict=True)) for row in A]
+
+
+def _rmatvec(A, y):  # A' y
+    k = len(A[0])
+    return [sum(A[i][j] * y[i] for i in range(len(A))) for j in range(k)]
+
+
+def _cholesky(H):
+    """Lower-triangular L with L L' = H (H SPD), unrolled."""
+    m = len(H)
+    L = [[None] * m for _ in range(m)]
+    for j in range(m):
+        d = H[j][j] - sum(L[j][k] * L[j][k] for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, jnp.finfo(d.dtype).tiny))
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, m):
+            L[i][j] = (H[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) * inv
+    return L
+
+
+def _cho_solve(L, b):
+    m = len(L)
+    y = [None] * m
+    for i in range(m):
+        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+    x = [None] * m
+    for i in reversed(range(m)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, m))) / L[i][i]
+    return x
+
+
+def _normal_matrix(Qe, Ge, w):
+    """Q + G' diag(w) G as a list of lists."""
+    m, p = len(Qe), len(Ge)
+    return [
+        [Qe[i][j] + sum(Ge[r][i] * w[r] * Ge[r][j] for r in range(p)) for j in range(m)]
+        for i in range(m)
+    ]
+
+
+def _max_step(v, dv):
+    """Largest alpha in (0, 1] keeping v + alpha dv >= 0."""
+    alpha = jnp.ones_like(v[0])
+    for vi, di in zip(v, dv, strict=True):
+        alpha = jnp.where(di < 0, jnp.minimum(alpha, -vi / jnp.where(di < 0, di, -1.0)), alpha)
+    return alpha
+
+
+# ---- the solver ----------------------------------------------------------------------------
+
+
+class _State(NamedTuple):
+    x: list
+    s: list
+    z: list
+    k: jax.Array
+    done: jax.Array
+    res: jax.Array
+    best: tuple  # (x, s, z, res) of the lowest-residual iterate so far
+
+
+def _residuals(Qe, qe, Ge, he, x, s, z, scale):
+    rx = [a + b + c for a, b, c in zip(_matvec(Qe, x), qe, _rmatvec(Ge, z), strict=True)]
+    rz = [a + b - c for a, b, c in zip(_matvec(Ge, x), s, he, strict=True)]
+    mu = sum(si * zi for si, zi in zip(s, z, strict=True)) / len(s)
+    r_inf = functools.reduce(jnp.maximum, [jnp.abs(r) for r in rx + rz])
+    return rx, rz, mu, jnp.maximum(r_inf, mu) / scale
+
+
+def _iteration(Qe, qe, Ge, he, scale, tol, st: _State) -> _State:
+    x, s, z = st.x, st.s, st.z
+    rx, rz, mu, _ = _residuals(Qe, qe, Ge, he, x, s, z, scale)
+    w = [zi / si for zi, si in zip(z, s, strict=True)]
+    L = _cholesky(_normal_matrix(Qe, Ge, w))
+
+    def newton(rc):
+        # Z ds + S dz = -rc,  Q dx + G'dz = -rx,  G dx + ds = -rz
+        t = [(rci - zi * rzi) / si for rci, zi, rzi, si in zip(rc, z, rz, s, strict=True)]
+        rhs = [-a + b for a, b in zip(rx, _rmatvec(Ge, t), strict=True)]
+        dx = _cho_solve(L, rhs)
+        ds = [-a - b for a, b in zip(rz, _matvec(Ge, dx), strict=True)]
+        dz = [(-rci - zi * dsi) / si for rci, zi, dsi, si in zip(rc, z, ds, s, strict=True)]
+        return dx, ds, dz
+
+    # predictor (affine scaling)
+    rc_aff = [si * zi for si, zi in zip(s, z, strict=True)]
+    dx_a, ds_a, dz_a = newton(rc_aff)
+    alpha_a = jnp.minimum(_max_step(s, ds_a), _max_step(z, dz_a))
+    mu_aff = sum(
+        (si + alpha_a * dsi) * (zi + alpha_a * dzi)
+        for si, dsi, zi, dzi in zip(s, ds_a, z, dz_a, strict=True)
+    ) / len(s)
+    sigma = jnp.clip(mu_aff / mu, 0.0, 1.0) ** 3
+    # corrector (centering + second-order term)
+    rc = [
+        si * zi + dsi * dzi - sigma * mu for si, zi, dsi, dzi in zip(s, z, ds_a, dz_a, strict=True)
+    ]
+    dx, ds, dz = newton(rc)
+    alpha = jnp.minimum(1.0, STEP_FRACTION * jnp.minimum(_max_step(s, ds), _max_step(z, dz)))
+    x_n = [a + alpha * b for a, b in zip(x, dx, strict=True)]
+    s_n = [a + alpha * b for a, b in zip(s, ds, strict=True)]
+    z_n = [a + alpha * b for a, b in zip(z, dz, strict=True)]
+    *_, res_n = _residuals(Qe, qe, Ge, he, x_n, s_n, z_n, scale)
+    ok = functools.reduce(
+        jnp.logical_and, [jnp.isfinite(v) & (v > 0) for v in s_n + z_n] + [jnp.isfinite(res_n)]
+    )
+    keep = st.done | ~ok  # frozen lanes: converged, or the step would leave the interior
+
+    def sel(new, old):
+        return [jnp.where(keep, o, nw) for nw, o in zip(new, old, strict=True)]
+
+    res = jnp.where(keep, st.res, res_n)
+    done = st.done | ~ok | (res <= tol)
+    bx, bs, bz, bres = st.best
+    better = res < bres
+
+    def pick(new, old):
+        return [jnp.where(better, nw, o) for nw, o in zip(new, old, strict=True)]
+
+    x_k, s_k, z_k = sel(x_n, x), sel(s_n, s), sel(z_n, z)
+    best = (pick(x_k, bx), pick(s_k, bs), pick(z_k, bz), jnp.minimum(res, bres))
+    return _State(x_k, s_k, z_k, st.k + (~keep).astype(jnp.int32), done, res, best)
+
+
+def _initial_point(Qe, qe, Ge, he):
+    """CVXOPT-style start: least-squares x, then s and z shifted into the interior."""
+    ones = [jnp.ones_like(h) for h in he]
+    L = _cholesky(_normal_matrix(Qe, Ge, ones))
+    x = _cho_solve(L, [-a + b for a, b in zip(qe, _rmatvec(Ge, he), strict=True)])
+    s = [h - g for h, g in zip(he, _matvec(Ge, x), strict=True)]
+    z = [-si for si in s]
+
+    def shift(v):
+        lo = functools.reduce(jnp.minimum, v)
+        return [jnp.where(lo <= 0, vi - lo + 1.0, vi) for vi in v]
+
+    return x, shift(s), shift(z)
+
+
+def _solve(Q, q, G, h, max_iter: int, tol: float, unroll: int):
+    m, p = q.shape[-1], h.shape[-1]
+    Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
+    qe, he = [q[i] for i in range(m)], [h[i] for i in range(p)]
+    scale = 1.0 + jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(h)))
+    x, s, z = _initial_point(Qe, qe, Ge, he)
+    *_, res = _residuals(Qe, qe, Ge, he, x, s, z, scale)
+    st = _State(x, s, z, jnp.int32(0), res <= tol, res, (x, s, z, res))
+
+    def body(carry):
+        st, trips = carry
+        for _ in range(unroll):
+            st = _iteration(Qe, qe, Ge, he, scale, tol, st)
+        return st, trips + 1
+
+    def cond(carry):
+        st, trips = carry
+        return (~st.done) & (trips * unroll < max_iter)
+
+    st, _ = jax.lax.while_loop(cond, body, (st, jnp.int32(0)))
+    bx, bs, bz, bres = st.best  # the iterate with the lowest residual, usually the last
+    return jnp.stack(bx), IPMInfo(bres <= tol, st.k, bres, jnp.stack(bz), jnp.stack(bs))
+
+
+def _equality_qp(Qe, qe, Ge, he, active, eps):
+    """Solve ``min 1/2 x'Qx + q'x s.t. G_i x = h_i (i active)`` by the range-space method
+    ``(G_A Q^-1 G_A') lam = -h_A - G_A Q^-1 q``, ``x = -Q^-1 (q + G_A' lam)``."""
+    m, p = len(qe), len(he)
+    Lq = _cholesky(Qe)
+    qinv_q = _cho_solve(Lq, qe)
+    qinv_gt = [_cho_solve(Lq, Ge[r]) for r in range(p)]  # Q^-1 G_r'
+    M = [[sum(Ge[i][k] * qinv_gt[j][k] for k in range(m)) for j in range(p)] for i in range(p)]
+    A = [[jnp.where(active[i] & active[j], M[i][j], 0.0) for j in range(p)] for i in range(p)]
+    # Regularised factor (duplicate active rows make A singular), then iterative refinement
+    # against the unregularised A: a proximal-point iteration that removes the bias.
+    reg = [jnp.where(active[i], 10 * eps * (1.0 + M[i][i]), 1.0) for i in range(p)]
+    L = _cholesky([[A[i][j] + (reg[i] if i == j else 0.0) for j in range(p)] for i in range(p)])
+    rhs = [
+        jnp.where(active[i], -he[i] - sum(Ge[i][k] * qinv_q[k] for k in range(m)), 0.0)
+        for i in range(p)
+    ]
+    lam = _cho_solve(L, rhs)
+    for _ in range(3):
+        r = [rhs[i] - sum(A[i][j] * lam[j] for j in range(p)) for i in range(p)]
+        r = [jnp.where(active[i], r[i], 0.0) for i in range(p)]
+        lam = [a + b for a, b in zip(lam, _cho_solve(L, r), strict=True)]
+    x = [-(qinv_q[k] + sum(qinv_gt[r][k] * lam[r] for r in range(p))) for k in range(m)]
+    return x, lam
+
+
+def polish(Q, q, G, h, z, s, refinements: int = 2):
+    """Active-set polish of an interior-point solution.
+
+    Starts from the rows the IPM found active (``z > s``), solves the equality-constrained
+    QP on them exactly, and refines the set ``refinements`` times (drop rows with a
+    negative multiplier, add violated rows), as one step of a primal-dual active-set
+    method. Returns ``(x, valid)``; valid when x is primal feasible and the multipliers are
+    non-negative to round-off. The active set is found without gradients; x is then
+    recomputed differentiably on it (on the empty set where invalid, so no lane can
+    poison the gradient), which gives the active-set derivative of the solution.
+    """
+    m, p = q.shape[-1], h.shape[-1]
+    eps = jnp.finfo(q.dtype).eps
+
+    def lists(Q, q, G, h):
+        return _rows(Q, m, m), [q[i] for i in range(m)], _rows(G, p, m), [h[i] for i in range(p)]
+
+    Qe, qe, Ge, he = lists(*jax.lax.stop_gradient((Q, q, G, h)))
+    scale = 1.0 + jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(h)))
+    tol = 32 * eps * jax.lax.stop_gradient(scale)
+    active = [jax.lax.stop_gradient(z[i] > s[i]) for i in range(p)]
+    for it in range(refinements + 1):
+        x, lam = _equality_qp(Qe, qe, Ge, he, active, eps)
+        gx = _matvec(Ge, x)
+        violated = [gx[i] > he[i] + tol for i in range(p)]
+        negative = [lam[i] < -tol for i in range(p)]
+        ok = functools.reduce(
+            jnp.logical_and, [~v for v in violated] + [~n for n in negative]
+        ) & functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in x])
+        if it < refinements:
+            active = [
+                jnp.where(ok, a, (a & ~n) | v)
+                for a, n, v in zip(active, negative, violated, strict=True)
+            ]
+    active = [a & ok for a in active]
+    x, _ = _equality_qp(*lists(Q, q, G, h), active, eps)
+    return jnp.stack(x), ok
+
+
+def default_tol(dtype) -> float:
+    """Scaled KKT tolerance: 1e-6 in float32, 1e-12 in float64."""
+    return 1e-6 if jnp.dtype(dtype) == jnp.float32 else 1e-12
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
+def ipm_solve(Q, q, G, h, max_iter=30, tol=1e-7, unroll=2):
+    """Solve one QP; returns ``(x, IPMInfo)``. Differentiable in (Q, q, G, h) through x."""
+    return _solve(Q, q, G, h, max_iter, tol, unroll)
+
+
+def _fwd(Q, q, G, h, max_iter, tol, unroll):
+    x, info = _solve(Q, q, G, h, max_iter, tol, unroll)
+    return (x, info), (Q, G, x, info.z, info.s)
+
+
+def _bwd(max_iter, tol, unroll, res, cts):
+    del max_iter, tol, unroll
+    Q, G, x, z, s = res
+    g = cts[0]
+    m, p = x.shape[-1], s.shape[-1]
+    Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
+    tiny = jnp.finfo(s.dtype).tiny
+    w_max = 1.0 / jnp.finfo(s.dtype).eps ** 2
+    w = [jnp.minimum(z[i] / jnp.maximum(s[i], tiny), w_max) for i in range(p)]
+    L = _cholesky(_normal_matrix(Qe, Ge, w))
+    a = _cho_solve(L, [g[i] for i in range(m)])
+    Ga = _matvec(Ge, a)
+    zb = [w[i] * Ga[i] for i in range(p)]  # z * b with b = (G a)/s
+    a, zb = jnp.stack(a), jnp.stack(zb)
+    dQ = -0.5 * (jnp.outer(a, x) + jnp.outer(x, a))
+    dq = -a
+    dG = -(jnp.outer(z, a) + jnp.outer(zb, x))
+    dh = zb
+    return dQ, dq, dG, dh
+
+
+ipm_solve.defvjp(_fwd, _bwd)

@@ -1,0 +1,207 @@
+"""The QP solvers: agreement with the exact oracle and qpax, KKT, gradients, robustness."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxplatoon import cbf, testing
+from jaxplatoon.qp import ipm, solve_qp
+
+N_INSTANCES = 12_000
+
+
+def _feasible(t):
+    """The surrogate the safety filter solves in infeasible lanes (hard bounds relaxed)."""
+    inf = cbf.is_infeasible(t)
+    return t._replace(
+        ub_cbf=jnp.where(inf, t.a_max, t.ub_cbf), ub_feas=jnp.where(inf, t.a_max, t.ub_feas)
+    )
+
+
+def _solve_u(method, **opts):
+    def f(t, u_rl):
+        t = _feasible(t)
+        Q, q, G, h = cbf.qp_matrices(t, u_rl)
+        return u_rl + solve_qp(Q, q, G, h, method=method, **opts)[0]
+
+    return jax.jit(jax.vmap(f))
+
+
+@pytest.fixture(scope="module")
+def instances():
+    with jax.enable_x64(True):
+        t64, u64, kind = testing.random_cbf_instances(
+            jax.random.key(0), N_INSTANCES, dtype=jnp.float64
+        )
+        exact64 = np.asarray(
+            jax.jit(jax.vmap(lambda t, u: cbf.solve_exact(_feasible(t), u)))(t64, u64)
+        )
+        t64 = jax.tree.map(np.asarray, t64)
+        u64 = np.asarray(u64)
+    return t64, u64, np.asarray(kind), exact64
+
+
+def test_ipm_float32_agrees_with_exact_float64_oracle(instances):
+    t64, u64, kind, exact64 = instances
+    t32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), t64)
+    # the float32 problem is the float64 one rounded; compare with the oracle of that data
+    with jax.enable_x64(True):
+        t_r = jax.tree.map(lambda a: jnp.asarray(np.asarray(a, np.float64)), t32)
+        u_r = jnp.asarray(np.asarray(jnp.asarray(u64, jnp.float32), np.float64))
+        oracle = np.asarray(
+            jax.jit(jax.vmap(lambda t, u: cbf.solve_exact(_feasible(t), u)))(t_r, u_r)
+        )
+    u_ipm = np.asarray(_solve_u("ipm")(t32, jnp.asarray(u64, jnp.float32)), np.float64)
+    err = np.abs(u_ipm - oracle)
+    for k, name in enumerate(testing.KINDS):
+        assert err[kind == k].max() <= 1e-4, (name, err[kind == k].max())
+    assert np.isfinite(u_ipm).all()
+
+
+def test_ipm_float64_agrees_with_exact_to_1e8(instances):
+    t64, u64, kind, exact64 = instances
+    with jax.enable_x64(True):
+        u_ipm = np.asarray(_solve_u("ipm")(jax.tree.map(jnp.asarray, t64), jnp.asarray(u64)))
+    err = np.abs(u_ipm - exact64)
+    assert err.max() <= 1e-8, (err.max(), testing.KINDS[kind[np.argmax(err)]])
+
+
+def test_qpax_implicit_agrees_with_exact(instances):
+    t64, u64, kind, exact64 = instances
+    sub = slice(0, 3000)
+    with jax.enable_x64(True):
+        t = jax.tree.map(lambda a: jnp.asarray(a[sub]), t64)
+        u_qpax = np.asarray(_solve_u("qpax", backend="i")(t, jnp.asarray(u64[sub])))
+    err = np.abs(u_qpax - exact64[sub])
+    # qpax's own tolerance, loosest on the |u_rl| ~ 1e3 instances
+    assert np.quantile(err, 0.99) <= 1e-3 and err.max() < 0.1
+
+
+def test_ipm_satisfies_kkt_on_random_dense_qps():
+    """An oracle-free check on generic problems: primal feasibility, dual feasibility,
+    complementarity and stationarity of the returned point and multipliers."""
+    with jax.enable_x64(True):
+        key = jax.random.key(1)
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        B, m, p = 2000, 4, 7
+        A = jax.random.normal(k1, (B, m, m))
+        Q = A @ jnp.swapaxes(A, 1, 2) + 0.1 * jnp.eye(m)
+        q = jax.random.normal(k2, (B, m)) * 3
+        G = jax.random.normal(k3, (B, p, m))
+        h = jax.random.uniform(k4, (B, p)) + 0.1  # x = 0 strictly feasible
+        x, info = jax.jit(jax.vmap(lambda *a: solve_qp(*a, return_info=True)))(Q, q, G, h)
+        x = np.asarray(x)
+        slack = np.asarray(h) - np.einsum("bpm,bm->bp", G, x)
+        assert slack.min() >= -1e-9
+        # stationarity with the multipliers of the active set recovered by least squares
+        grad = np.einsum("bij,bj->bi", Q, x) + np.asarray(q)
+        act = slack < 1e-7
+        worst = 0.0
+        for b in range(B):
+            Ga = np.asarray(G[b])[act[b]]
+            if Ga.shape[0] == 0:
+                worst = max(worst, np.abs(grad[b]).max())
+                continue
+            lam, *_ = np.linalg.lstsq(Ga.T, -grad[b], rcond=None)
+            assert lam.min() >= -1e-6
+            worst = max(worst, np.abs(grad[b] + Ga.T @ lam).max())
+        assert worst <= 1e-7
+        assert float(info.converged.mean()) > 0.99  # the polish finishes the rest
+
+
+def _fd(f, x, eps):
+    return (f(x + eps) - f(x - eps)) / (2 * eps)
+
+
+@pytest.mark.parametrize("polish", [True, False])
+def test_generic_qp_gradients_match_finite_differences(polish):
+    """d x / d(Q, q, G, h) by the IPM (polished and custom_vjp paths) against central
+    finite differences of the float64 solution."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(0)
+        m, p = 3, 5
+        A = rng.normal(size=(m, m))
+        Q = jnp.asarray(A @ A.T + np.eye(m))
+        q = jnp.asarray(rng.normal(size=m) * 2)
+        G = jnp.asarray(rng.normal(size=(p, m)))
+        h = jnp.asarray(rng.uniform(0.1, 1.0, size=p))
+        c = jnp.asarray(rng.normal(size=m))
+
+        @jax.jit
+        def loss(Q, q, G, h):
+            return c @ solve_qp(Q, q, G, h, polish=polish, tol=1e-13)
+
+        grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(Q, q, G, h)
+        assert all(np.isfinite(np.asarray(g)).all() for g in grads)
+        x, info = solve_qp(Q, q, G, h, return_info=True)
+        active = np.asarray(info.s) < 1e-6
+        assert 0 < active.sum() < p  # a non-trivial active set
+        args = [Q, q, G, h]
+        for i, g in enumerate(grads):
+            for _ in range(4):  # random directions; symmetric ones for Q
+                D = rng.normal(size=args[i].shape)
+                if i == 0:
+                    D = 0.5 * (D + D.T)
+
+                def f(e, i=i, D=D):
+                    a = list(args)
+                    a[i] = args[i] + e * jnp.asarray(D)
+                    return float(loss(*a))
+
+                np.testing.assert_allclose(
+                    float(jnp.sum(g * D)), _fd(f, 0.0, 1e-6), rtol=1e-5, atol=1e-7
+                )
+
+
+def test_ipm_no_nan_over_a_million_float32_instances():
+    f = _solve_u("ipm")
+    grad_f = jax.jit(
+        jax.vmap(
+            jax.grad(
+                lambda t, u: jnp.sum(u + solve_qp(*cbf.qp_matrices(_feasible(t), u))[0]),
+                argnums=(0, 1),
+            )
+        )
+    )
+    for i in range(5):
+        t, u, _ = testing.random_cbf_instances(jax.random.key(100 + i), 200_000)
+        assert np.isfinite(np.asarray(f(t, u))).all()
+        gt, gu = grad_f(t, u)
+        assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves((gt, gu)))
+
+
+def test_ipm_freezes_converged_lanes_and_reports_status():
+    t, u, _ = testing.random_cbf_instances(jax.random.key(5), 600)
+
+    def f(t, u):
+        Q, q, G, h = cbf.qp_matrices(_feasible(t), u)
+        return solve_qp(Q, q, G, h, return_info=True, max_iter=60)
+
+    x, info = jax.jit(jax.vmap(f))(t, u)
+    assert info.iterations.max() <= 60
+    assert float(info.converged.mean()) > 0.95
+    assert np.asarray(info.s).min() > 0 and np.asarray(info.z).min() > 0  # stayed interior
+
+
+def test_solve_qp_errors_name_the_problem():
+    Q, q = jnp.eye(2), jnp.zeros(2)
+    with pytest.raises(ValueError, match="shapes"):
+        solve_qp(Q, q, jnp.ones((3, 3)), jnp.ones(3))
+    with pytest.raises(ValueError, match="method"):
+        solve_qp(Q, q, jnp.ones((1, 2)), jnp.ones(1), method="osqp")
+    with pytest.raises(ValueError, match="unknown ipm options"):
+        solve_qp(Q, q, jnp.ones((1, 2)), jnp.ones(1), tolerance=1e-3)
+
+
+def test_polish_is_exact_on_a_vertex():
+    # min (x-3)^2 + (y-3)^2, x <= 1, y <= 2: solution (1, 2)
+    Q = 2 * jnp.eye(2)
+    q = jnp.array([-6.0, -6.0])
+    G = jnp.eye(2)
+    h = jnp.array([1.0, 2.0])
+    x, info = solve_qp(Q, q, G, h, return_info=True)
+    np.testing.assert_allclose(x, [1.0, 2.0], atol=1e-6)
+    xp, valid = ipm.polish(Q, q, G, h, info.z, info.s)
+    assert bool(valid)
+    np.testing.assert_array_equal(np.asarray(xp), [1.0, 2.0])
