@@ -90,7 +90,8 @@ def test_ipm_satisfies_kkt_on_random_dense_qps():
         q = jax.random.normal(k2, (B, m)) * 3
         G = jax.random.normal(k3, (B, p, m))
         h = jax.random.uniform(k4, (B, p)) + 0.1  # x = 0 strictly feasible
-        x, info = jax.jit(jax.vmap(lambda *a: solve_qp(*a, return_info=True)))(Q, q, G, h)
+        solve = jax.vmap(lambda *a: solve_qp(*a, return_info=True, max_iter=30))
+        x, info = jax.jit(solve)(Q, q, G, h)
         x = np.asarray(x)
         slack = np.asarray(h) - np.einsum("bpm,bm->bp", G, x)
         assert slack.min() >= -1e-9

@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxplatoon.qp.ipm import IPMInfo, default_tol, ipm_solve, polish
+from jaxplatoon.qp.ipm import IPMInfo, default_max_iter, default_tol, ipm_solve, polish
 
 METHODS = ("ipm", "qpax")
 
@@ -37,7 +37,7 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
       method: "ipm" or "qpax".
       return_info: also return the solver status (``IPMInfo`` for "ipm"); the status is
         not differentiated, the primal stays differentiable.
-      **options: "ipm": ``max_iter`` (30), ``tol`` (1e-6 float32 / 1e-12 float64),
+      **options: "ipm": ``max_iter`` (8 float32 / 12 float64), ``tol`` (1e-6 float32 / 1e-12 float64),
         ``unroll`` (2 iterations per loop trip), ``polish`` (True: finish with the exact
         active-set solution where it is valid, see :func:`jaxplatoon.qp.ipm.polish`);
         "qpax": ``backend`` ("e" or "i") and the keywords of ``qpax.solve_qp_primal``.
@@ -54,7 +54,7 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
     if method == "ipm":
         dtype = jnp.result_type(Q, q, G, h)
         Q, q, G, h = (a.astype(dtype) for a in (Q, q, G, h))
-        max_iter = int(options.pop("max_iter", 30))
+        max_iter = int(options.pop("max_iter", default_max_iter(dtype)))
         tol = float(options.pop("tol", default_tol(dtype)))
         unroll = int(options.pop("unroll", 2))
         polish_on = bool(options.pop("polish", True))
@@ -62,7 +62,9 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
             raise ValueError(f"unknown ipm options {sorted(options)}")
         x, info = ipm_solve(Q, q, G, h, max_iter, tol, unroll)
         if polish_on:
-            x_pol, valid = polish(Q, q, G, h, info.z, info.s)
+            x_pol, valid = polish(
+                Q, q, G, h, jax.lax.stop_gradient(info.z), jax.lax.stop_gradient(info.s)
+            )
             x = jnp.where(valid, x_pol, x)
         return (x, jax.lax.stop_gradient(info)) if return_info else x
     if method == "qpax":

@@ -108,6 +108,7 @@ class _State(NamedTuple):
     done: jax.Array
     res: jax.Array
     best: tuple  # (x, s, z, res) of the lowest-residual iterate so far
+    kkt: tuple  # (rx, rz, mu) at (x, s, z)
 
 
 def _residuals(Qe, qe, Ge, he, x, s, z, scale):
@@ -120,7 +121,7 @@ def _residuals(Qe, qe, Ge, he, x, s, z, scale):
 
 def _iteration(Qe, qe, Ge, he, scale, tol, st: _State) -> _State:
     x, s, z = st.x, st.s, st.z
-    rx, rz, mu, _ = _residuals(Qe, qe, Ge, he, x, s, z, scale)
+    rx, rz, mu = st.kkt
     w = [zi / si for zi, si in zip(z, s, strict=True)]
     L = _cholesky(_normal_matrix(Qe, Ge, w))
 
@@ -151,7 +152,7 @@ def _iteration(Qe, qe, Ge, he, scale, tol, st: _State) -> _State:
     x_n = [a + alpha * b for a, b in zip(x, dx, strict=True)]
     s_n = [a + alpha * b for a, b in zip(s, ds, strict=True)]
     z_n = [a + alpha * b for a, b in zip(z, dz, strict=True)]
-    *_, res_n = _residuals(Qe, qe, Ge, he, x_n, s_n, z_n, scale)
+    rx_n, rz_n, mu_n, res_n = _residuals(Qe, qe, Ge, he, x_n, s_n, z_n, scale)
     ok = functools.reduce(
         jnp.logical_and, [jnp.isfinite(v) & (v > 0) for v in s_n + z_n] + [jnp.isfinite(res_n)]
     )
@@ -170,7 +171,8 @@ def _iteration(Qe, qe, Ge, he, scale, tol, st: _State) -> _State:
 
     x_k, s_k, z_k = sel(x_n, x), sel(s_n, s), sel(z_n, z)
     best = (pick(x_k, bx), pick(s_k, bs), pick(z_k, bz), jnp.minimum(res, bres))
-    return _State(x_k, s_k, z_k, st.k + (~keep).astype(jnp.int32), done, res, best)
+    kkt = (sel(rx_n, rx), sel(rz_n, rz), jnp.where(keep, mu, mu_n))
+    return _State(x_k, s_k, z_k, st.k + (~keep).astype(jnp.int32), done, res, best, kkt)
 
 
 def _initial_point(Qe, qe, Ge, he):
@@ -194,8 +196,8 @@ def _solve(Q, q, G, h, max_iter: int, tol: float, unroll: int):
     qe, he = [q[i] for i in range(m)], [h[i] for i in range(p)]
     scale = 1.0 + jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(h)))
     x, s, z = _initial_point(Qe, qe, Ge, he)
-    *_, res = _residuals(Qe, qe, Ge, he, x, s, z, scale)
-    st = _State(x, s, z, jnp.int32(0), res <= tol, res, (x, s, z, res))
+    rx, rz, mu, res = _residuals(Qe, qe, Ge, he, x, s, z, scale)
+    st = _State(x, s, z, jnp.int32(0), res <= tol, res, (x, s, z, res), (rx, rz, mu))
 
     def body(carry):
         st, trips = carry
@@ -212,53 +214,56 @@ def _solve(Q, q, G, h, max_iter: int, tol: float, unroll: int):
     return jnp.stack(bx), IPMInfo(bres <= tol, st.k, bres, jnp.stack(bz), jnp.stack(bs))
 
 
+def _range_space(Qe, Ge, active, eps):
+    """Factors for equality-constrained solves on the active rows: the Cholesky factor of
+    Q, the columns Q^-1 G_r', M = G Q^-1 G', and the factor of M on the active rows
+    (regularised, identity on the inactive ones)."""
+    m, p = len(Qe), len(Ge)
+    Lq = _cholesky(Qe)
+    qinv_gt = [_cho_solve(Lq, Ge[r]) for r in range(p)]  # Q^-1 G_r'
+    M = [[sum(Ge[i][k] * qinv_gt[j][k] for k in range(m)) for j in range(p)] for i in range(p)]
+    A = [[jnp.where(active[i] & active[j], M[i][j], 0.0) for j in range(p)] for i in range(p)]
+    # Regularised factor (duplicate active rows make A singular); solves refine against the
+    # unregularised A, a proximal-point iteration that removes the bias.
+    reg = [jnp.where(active[i], 10 * eps * (1.0 + M[i][i]), 1.0) for i in range(p)]
+    La = _cholesky([[A[i][j] + (reg[i] if i == j else 0.0) for j in range(p)] for i in range(p)])
+    return Lq, qinv_gt, A, La
+
+
+def _active_solve(A, La, active, rhs, sweeps=3):
+    """Solve A_AA y = rhs_A (y = 0 off the active set) with iterative refinement."""
+    p = len(rhs)
+    rhs = [jnp.where(active[i], rhs[i], 0.0) for i in range(p)]
+    y = _cho_solve(La, rhs)
+    for _ in range(sweeps):
+        r = [
+            jnp.where(active[i], rhs[i] - sum(A[i][j] * y[j] for j in range(p)), 0.0)
+            for i in range(p)
+        ]
+        y = [a + b for a, b in zip(y, _cho_solve(La, r), strict=True)]
+    return y
+
+
 def _equality_qp(Qe, qe, Ge, he, active, eps):
     """Solve ``min 1/2 x'Qx + q'x s.t. G_i x = h_i (i active)`` by the range-space method
     ``(G_A Q^-1 G_A') lam = -h_A - G_A Q^-1 q``, ``x = -Q^-1 (q + G_A' lam)``."""
     m, p = len(qe), len(he)
-    Lq = _cholesky(Qe)
+    Lq, qinv_gt, A, La = _range_space(Qe, Ge, active, eps)
     qinv_q = _cho_solve(Lq, qe)
-    qinv_gt = [_cho_solve(Lq, Ge[r]) for r in range(p)]  # Q^-1 G_r'
-    M = [[sum(Ge[i][k] * qinv_gt[j][k] for k in range(m)) for j in range(p)] for i in range(p)]
-    A = [[jnp.where(active[i] & active[j], M[i][j], 0.0) for j in range(p)] for i in range(p)]
-    # Regularised factor (duplicate active rows make A singular), then iterative refinement
-    # against the unregularised A: a proximal-point iteration that removes the bias.
-    reg = [jnp.where(active[i], 10 * eps * (1.0 + M[i][i]), 1.0) for i in range(p)]
-    L = _cholesky([[A[i][j] + (reg[i] if i == j else 0.0) for j in range(p)] for i in range(p)])
-    rhs = [
-        jnp.where(active[i], -he[i] - sum(Ge[i][k] * qinv_q[k] for k in range(m)), 0.0)
-        for i in range(p)
-    ]
-    lam = _cho_solve(L, rhs)
-    for _ in range(3):
-        r = [rhs[i] - sum(A[i][j] * lam[j] for j in range(p)) for i in range(p)]
-        r = [jnp.where(active[i], r[i], 0.0) for i in range(p)]
-        lam = [a + b for a, b in zip(lam, _cho_solve(L, r), strict=True)]
+    rhs = [-he[i] - sum(Ge[i][k] * qinv_q[k] for k in range(m)) for i in range(p)]
+    lam = _active_solve(A, La, active, rhs)
     x = [-(qinv_q[k] + sum(qinv_gt[r][k] * lam[r] for r in range(p))) for k in range(m)]
     return x, lam
 
 
-def polish(Q, q, G, h, z, s, refinements: int = 2):
-    """Active-set polish of an interior-point solution.
-
-    Starts from the rows the IPM found active (``z > s``), solves the equality-constrained
-    QP on them exactly, and refines the set ``refinements`` times (drop rows with a
-    negative multiplier, add violated rows), as one step of a primal-dual active-set
-    method. Returns ``(x, valid)``; valid when x is primal feasible and the multipliers are
-    non-negative to round-off. The active set is found without gradients; x is then
-    recomputed differentiably on it (on the empty set where invalid, so no lane can
-    poison the gradient), which gives the active-set derivative of the solution.
-    """
+def _polish(Q, q, G, h, z, s, refinements):
     m, p = q.shape[-1], h.shape[-1]
     eps = jnp.finfo(q.dtype).eps
-
-    def lists(Q, q, G, h):
-        return _rows(Q, m, m), [q[i] for i in range(m)], _rows(G, p, m), [h[i] for i in range(p)]
-
-    Qe, qe, Ge, he = lists(*jax.lax.stop_gradient((Q, q, G, h)))
+    Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
+    qe, he = [q[i] for i in range(m)], [h[i] for i in range(p)]
     scale = 1.0 + jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(h)))
-    tol = 32 * eps * jax.lax.stop_gradient(scale)
-    active = [jax.lax.stop_gradient(z[i] > s[i]) for i in range(p)]
+    tol = 32 * eps * scale
+    active = [z[i] > s[i] for i in range(p)]
     for it in range(refinements + 1):
         x, lam = _equality_qp(Qe, qe, Ge, he, active, eps)
         gx = _matvec(Ge, x)
@@ -272,14 +277,68 @@ def polish(Q, q, G, h, z, s, refinements: int = 2):
                 jnp.where(ok, a, (a & ~n) | v)
                 for a, n, v in zip(active, negative, violated, strict=True)
             ]
-    active = [a & ok for a in active]
-    x, _ = _equality_qp(*lists(Q, q, G, h), active, eps)
-    return jnp.stack(x), ok
+    return jnp.stack(x), ok, jnp.stack(lam), jnp.stack(active)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(6,))
+def polish(Q, q, G, h, z, s, refinements: int = 2):
+    """Active-set polish of an interior-point solution.
+
+    Starts from the rows the IPM found active (``z > s``), solves the equality-constrained
+    QP on them exactly (range-space method with iterative refinement), and refines the set
+    ``refinements`` times (drop rows with a negative multiplier, add violated rows), as a
+    few steps of a primal-dual active-set method. Returns ``(x, valid)``; valid when x is
+    primal feasible and the multipliers are non-negative to round-off.
+
+    Its VJP is the exact active-set sensitivity: with ``[Q G_A'; G_A 0][a; b] = [g; 0]``,
+    ``dL/dq = -a``, ``dL/dh_A = b``, ``dL/dG_A = -(lam_A a' + b x')``,
+    ``dL/dQ = -(a x' + x a')/2``; zero for the inactive rows, z and s.
+    """
+    x, ok, _, _ = _polish(Q, q, G, h, z, s, refinements)
+    return x, ok
+
+
+def _polish_fwd(Q, q, G, h, z, s, refinements):
+    x, ok, lam, active = _polish(Q, q, G, h, z, s, refinements)
+    return (x, ok), (Q, G, x, lam, active & ok, z, s)
+
+
+def _polish_bwd(refinements, res, cts):
+    del refinements
+    Q, G, x, lam, active, z, s = res
+    g = cts[0]
+    m, p = x.shape[-1], lam.shape[-1]
+    eps = jnp.finfo(x.dtype).eps
+    Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
+    act = [active[i] for i in range(p)]
+    Lq, qinv_gt, A, La = _range_space(Qe, Ge, act, eps)
+    qinv_g = _cho_solve(Lq, [g[i] for i in range(m)])
+    # b = (G_A Q^-1 G_A')^-1 G_A Q^-1 g,  a = Q^-1 (g - G_A' b)
+    b = _active_solve(A, La, act, _matvec(Ge, qinv_g))
+    a = [qinv_g[k] - sum(qinv_gt[r][k] * b[r] for r in range(p)) for k in range(m)]
+    a, b = jnp.stack(a), jnp.stack(b)
+    lam_a = jnp.where(active, lam, 0.0)
+    dQ = -0.5 * (jnp.outer(a, x) + jnp.outer(x, a))
+    dG = -(jnp.outer(lam_a, a) + jnp.outer(b, x))
+    return dQ, -a, dG, b, jnp.zeros_like(z), jnp.zeros_like(s)
+
+
+polish.defvjp(_polish_fwd, _polish_bwd)
 
 
 def default_tol(dtype) -> float:
     """Scaled KKT tolerance: 1e-6 in float32, 1e-12 in float64."""
     return 1e-6 if jnp.dtype(dtype) == jnp.float32 else 1e-12
+
+
+def default_max_iter(dtype) -> int:
+    """Iteration cap: 8 in float32, 12 in float64.
+
+    Under vmap a batch runs until its slowest lane stops, so the cap sets the cost. The
+    polish needs only the active set, which 8 float32 iterations identify on the CBF-QPs
+    (the tests check the accuracy that results).
+    """
+    return 8 if jnp.dtype(dtype) == jnp.float32 else 12
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))

@@ -1,0 +1,185 @@
+"""The safety filter: agreement, gradients, the infeasible case, forward invariance."""
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxplatoon as jp
+from jaxplatoon import cbf, safety
+
+PARAMS = jp.make_params()
+NF = 2
+
+
+def _state(s_c=12.0, v_c=16.0, v_f=(17.0, 15.5), s_f=(9.0, 14.0), dtype=jnp.float32):
+    eq = jp.equilibrium(PARAMS)
+    s = eq.s.at[2].set(s_c).at[3].set(s_f[0]).at[4].set(s_f[1])
+    v = eq.v.at[2].set(v_c).at[3].set(v_f[0]).at[4].set(v_f[1])
+    return eq.replace(s=s.astype(dtype), v=v.astype(dtype))
+
+
+def test_gain_reparameterisation():
+    theta = cbf.init_cbf_params(NF, 0.1)
+    k = cbf.gains(theta, 0.1)
+    np.testing.assert_allclose(k.k_cav, 1.0, rtol=1e-5)
+    np.testing.assert_allclose(k.k_followers, [1.0, 1.0], rtol=1e-5)
+    np.testing.assert_allclose(k.k_feas, 10.0, rtol=1e-5)
+    extreme = cbf.CBFParams(jnp.float32(80.0), jnp.array([-80.0, 0.0]), jnp.float32(-80.0))
+    k = cbf.gains(extreme, 0.1)
+    assert 0 < float(k.k_cav) <= 10.0 and float(k.k_followers.min()) > 0
+    assert float(k.k_feas) > 0
+    with pytest.raises(ValueError, match="k_cbf"):
+        cbf.init_cbf_params(NF, 0.1, k_cbf=20.0)
+
+
+@pytest.mark.parametrize("method", ["ipm", "qpax", "exact"])
+def test_methods_agree_on_environment_states(method):
+    keys = jax.random.split(jax.random.key(0), 512)
+    s = 20.0 + 8.0 * jax.random.normal(keys[0], (512, 5))
+    v = 15.0 + 3.0 * jax.random.normal(keys[1], (512, 5))
+    u_rl = 4.0 * jax.random.normal(keys[2], (512,))
+    f_hat = jax.random.normal(keys[3], (512, 5))
+    k = cbf.gains(cbf.init_cbf_params(NF), 0.1)
+
+    def f(s, v, u, fh, method):
+        st = jp.EnvState(s=jnp.maximum(s, 1.0), v=jnp.maximum(v, 0.0), t=jnp.int32(0))
+        return safety.safety_filter(u, st, fh, k, PARAMS, method=method)
+
+    u_m, info = jax.jit(jax.vmap(lambda *a: f(*a, method)))(s, v, u_rl, f_hat)
+    u_e, _ = jax.jit(jax.vmap(lambda *a: f(*a, "exact")))(s, v, u_rl, f_hat)
+    tol = 1e-6 if method == "exact" else (1e-4 if method == "ipm" else 2e-3)
+    np.testing.assert_allclose(u_m, u_e, atol=tol)
+    # every hard constraint holds at the returned action where the QP was feasible
+    feas = ~np.asarray(info.infeasible)
+    hard = np.asarray(info.margins)[:, [0, NF + 1, NF + 2, NF + 3]]
+    assert hard[feas].min() >= -1e-3
+
+
+def test_gradients_match_finite_differences_of_the_exact_solution():
+    """d u / d(u_rl, theta_cbf, state) by the IPM layer against central differences of the
+    structured exact solution, float64, at points inside one active-set region."""
+    with jax.enable_x64(True):
+        params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), PARAMS)
+        cases = [
+            # (state, u_rl): CAV CBF active; follower slack active; interior
+            (_state(s_c=6.0, v_c=16.0, dtype=jnp.float64), 3.0),
+            (
+                _state(s_c=25.0, v_c=15.0, v_f=(21.0, 15.0), s_f=(20.0, 20.0), dtype=jnp.float64),
+                -1.0,
+            ),
+            (_state(s_c=20.0, v_c=15.0, dtype=jnp.float64), 0.5),
+        ]
+        theta = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), cbf.init_cbf_params(NF))
+        f_hat = jnp.array([0.0, 0.3, 0.0, 0.8, -0.2])
+
+        def u_of(u_rl, theta, s, v, method):
+            st = jp.EnvState(s=s, v=v, t=jnp.int32(0))
+            return safety.safety_filter(
+                u_rl, st, f_hat, cbf.gains(theta, params.dt), params, method=method
+            )[0]
+
+        grad_ipm = jax.jit(jax.grad(lambda *a: u_of(*a, "ipm"), argnums=(0, 1, 2, 3)))
+        exact = jax.jit(lambda *a: u_of(*a, "exact"))
+        n_nonzero = 0
+        for st, u_rl in cases:
+            args = [jnp.float64(u_rl), theta, st.s, st.v]
+            g = grad_ipm(*args)
+            flat_args, unravel = jax.flatten_util.ravel_pytree(args)
+            flat_g, _ = jax.flatten_util.ravel_pytree(list(g))
+
+            def fe(x):
+                return float(exact(*unravel(x)))
+
+            for i in range(flat_args.size):
+                e = jnp.zeros_like(flat_args).at[i].set(1.0)
+                fd1 = (fe(flat_args + 1e-6 * e) - fe(flat_args - 1e-6 * e)) / 2e-6
+                fd2 = (fe(flat_args + 1e-5 * e) - fe(flat_args - 1e-5 * e)) / 2e-5
+                if abs(fd1 - fd2) > 1e-6:  # an active-set switch within the stencil
+                    continue
+                np.testing.assert_allclose(float(flat_g[i]), fd1, atol=1e-6)
+                n_nonzero += abs(fd1) > 1e-3
+        assert n_nonzero >= 10  # the comparison covered real sensitivities
+
+
+def test_infeasible_gives_full_braking_a_flag_and_zero_gradient():
+    # closing at 15 m/s on a gap barely above tau v: no u >= a_min satisfies the CAV CBF
+    st = _state(s_c=0.3 * 30.0 + 0.05, v_c=30.0)
+    st = st.replace(v=st.v.at[1].set(15.0))
+    theta = cbf.init_cbf_params(NF)
+
+    def f(u_rl, theta, method):
+        k = cbf.gains(theta, PARAMS.dt)
+        return safety.safety_filter(u_rl, st, jnp.zeros(5), k, PARAMS, method=method)
+
+    for method in ("ipm", "qpax", "exact"):
+        u, info = jax.jit(lambda u, th, m=method: f(u, th, m))(2.0, theta)
+        assert bool(info.infeasible)
+        assert float(u) == -5.0
+        g_u, g_th = jax.jit(jax.grad(lambda u, th, m=method: f(u, th, m)[0], argnums=(0, 1)))(
+            2.0, theta
+        )
+        assert float(g_u) == 0.0
+        assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g_th))
+
+
+def _adversarial(kind):
+    def policy(key, obs, state, params):
+        del obs, params
+        if kind == "full_throttle":
+            u = jnp.float32(5.0)
+        elif kind == "bang_bang":
+            u = jnp.where((state.t // 10) % 2 == 0, 5.0, -5.0)
+        else:
+            u = jax.random.uniform(key, (), minval=-5.0, maxval=5.0)
+        return u, {}
+
+    return policy
+
+
+@pytest.mark.parametrize("kind", ["full_throttle", "bang_bang", "random"])
+def test_forward_invariance_of_the_cav_safe_set(kind):
+    """With the true HDV model in the CBFs, an adversarial CAV behind the filter keeps
+    h_c >= 0 at every step that follows a feasible QP, across S1 braking of the head or
+    HDV 1 at 1..5 m/s^2 for 1..8 s windows; no episode without infeasible steps collides."""
+    mags = jnp.linspace(1.0, 5.0, 9)
+    durs = jnp.linspace(1.0, 8.0, 15)
+    veh = jnp.array([0, 1])
+    V, M, D = jnp.meshgrid(veh, mags, durs, indexing="ij")
+    dist = jax.vmap(jp.grid_cell, in_axes=(0, 0, 0, None))(V.ravel(), M.ravel(), D.ravel(), -1.0)
+    B = V.size
+    base = jp.scenario_params(PARAMS, jp.no_disturbance())
+    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (B, *jnp.shape(x))), base)
+    params = params.replace(disturbance=dist)
+    traj, m = jp.simulate(
+        jp.safe_policy(_adversarial(kind)),
+        params,
+        jax.random.key(1),
+        num_platoons=B,
+        batched_params=True,
+    )
+    h_c = np.asarray(traj.s[:, :, 2] - 0.3 * traj.v[:, :, 2])  # (B, T+1)
+    infeasible = np.asarray(traj.extras["infeasible"])  # (B, T)
+    feasible_so_far = np.cumsum(infeasible, axis=1) == 0
+    assert h_c[:, 0].min() > 0
+    assert h_c[:, 1:][feasible_so_far].min() >= -1e-4
+    assert not np.asarray(m["collision"])[infeasible.sum(1) == 0].any()
+    print(
+        f"{kind}: {B} episodes, {int(infeasible.sum())} infeasible steps, min h_c {h_c.min():.4f}"
+    )
+    assert B >= 250
+
+
+def test_follower_cbfs_raise_the_minimum_follower_spacing_in_s2():
+    surge = jax.vmap(jp.surge_behind, in_axes=(None, 0))(3, jnp.linspace(0.5, 2.0, 8))
+    base = jp.scenario_params(PARAMS, jp.no_disturbance())
+    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (8, *jnp.shape(x))), base)
+    params = params.replace(disturbance=surge)
+    out = {}
+    for followers in (True, False):
+        pol = jp.safe_policy("car_following", followers=followers)
+        _, m = jp.simulate(pol, params, jax.random.key(0), num_platoons=8, batched_params=True)
+        out[followers] = np.asarray(m["min_spacing"][:, 2])  # vehicle 3's gap to the CAV
+    assert (out[True] >= out[False] - 1e-4).all()
+    assert (out[True] - out[False]).mean() > 1.0
