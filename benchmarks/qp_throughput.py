@@ -83,7 +83,7 @@ def main():
         dname = jnp.dtype(dtype).name
         for B in batches:
             t64, u64, _ = testing.random_cbf_instances(jax.random.key(B), B, dtype=jnp.float64)
-            t = jax.tree.map(lambda a: a.astype(dtype), t64)
+            t = jax.tree.map(lambda a, d=dtype: a.astype(d), t64)
             u = u64.astype(dtype)
             # oracle on exactly the rounded data
             t_r = jax.tree.map(lambda a: a.astype(jnp.float64), t)

@@ -89,7 +89,7 @@ def test_gradients_match_finite_differences_of_the_exact_solution():
             flat_args, unravel = jax.flatten_util.ravel_pytree(args)
             flat_g, _ = jax.flatten_util.ravel_pytree(list(g))
 
-            def fe(x):
+            def fe(x, unravel=unravel):
                 return float(exact(*unravel(x)))
 
             for i in range(flat_args.size):
