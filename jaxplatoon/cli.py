@@ -1,9 +1,27 @@
-"""Command line: ``python -m jaxplatoon train|evaluate ...``."""
+"""Command line: ``python -m jaxplatoon train|evaluate|si-eval ...``.
+
+Bad options give a one-line message on stderr and exit code 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+PRESET_NAMES = ("fast", "paper")
+
+_OVERRIDES = {
+    "total_timesteps": "total_timesteps",
+    "num_envs": "num_envs",
+    "num_steps": "num_steps",
+    "update_epochs": "update_epochs",
+    "num_minibatches": "num_minibatches",
+    "lr": "lr",
+    "qp": "qp_method",
+    "estimator": "estimator",
+    "updates_per_chunk": "updates_per_chunk",
+}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -15,56 +33,182 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxplatoon", description="Safe RL for mixed-autonomy platoons in JAX.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    t = sub.add_parser("train", help="train a controller (until the trainer lands: a demo)")
-    t.add_argument("--platoons", type=int, default=1024, help="platoons simulated at once")
+    t = sub.add_parser(
+        "train",
+        help="train a controller into a run directory",
+        description="Train a CAV controller with PPO (through the safety layer and with "
+        "online SI where the controller has them). Options override the preset. The run "
+        "directory receives config.json, metrics.jsonl, checkpoints/<update>/, "
+        "training_curve.png, eval.json, eval.md and status.json; an interrupted run "
+        "resumes from its last checkpoint when started again with the same options.",
+    )
+    t.add_argument(
+        "--preset",
+        choices=PRESET_NAMES,
+        default="fast",
+        help="fast: many platoons, large batches (default); paper: the paper's "
+        "hyperparameters and budget (200k steps, 2048 per update, minibatch 64, 10 epochs)",
+    )
+    t.add_argument(
+        "--controller",
+        choices=["ppo", "safe_rl", "safe_rl_si"],
+        default="safe_rl_si",
+        help="what to train (default: safe_rl_si, the paper's method)",
+    )
     t.add_argument("--seed", type=int, default=0)
-    e = sub.add_parser("evaluate", help="evaluate a built-in controller on S1 and S2")
-    e.add_argument("--controller", default="car_following")
+    t.add_argument("--run-dir", help="default: runs/<controller>_<preset>_seed<seed>")
+    t.add_argument("--total-timesteps", type=int, help="environment steps in all")
+    t.add_argument("--num-envs", type=int, help="platoons simulated in parallel")
+    t.add_argument("--num-steps", type=int, help="rollout steps per platoon per update")
+    t.add_argument("--update-epochs", type=int, help="PPO epochs per update")
+    t.add_argument("--num-minibatches", type=int, help="minibatches per epoch")
+    t.add_argument("--lr", type=float, help="Adam learning rate (linearly decayed)")
+    t.add_argument("--qp", choices=["ipm", "exact", "qpax"], help="QP solver of the safety layer")
+    t.add_argument(
+        "--estimator",
+        choices=["oracle", "nominal", "rls", "learned"],
+        help="HDV model in the CBFs (default: nominal for safe_rl, learned for safe_rl_si)",
+    )
+    t.add_argument(
+        "--heterogeneous",
+        action="store_true",
+        help="heterogeneous OVM drivers (one SI model per platoon)",
+    )
+    t.add_argument("--updates-per-chunk", type=int, help="updates between checkpoints")
+
+    e = sub.add_parser("evaluate", help="evaluate a trained run or a built-in controller")
+    e.add_argument("--run-dir", help="a run directory (its newest checkpoint is evaluated)")
+    e.add_argument(
+        "--controller",
+        default="car_following",
+        help="a built-in controller, when no --run-dir is given",
+    )
+
+    s = sub.add_parser("si-eval", help="acceleration-prediction MSE of learned SI and RLS")
+    s.add_argument("--steps", type=int, default=5000, help="online training steps")
+    s.add_argument("--platoons", type=int, default=64, help="platoons trained at once")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default="benchmarks/results", help="folder for si_mse.json/.md")
     return p
 
 
-def _demo(platoons: int, seed: int) -> int:
-    import time
+def _error(message: str) -> int:
+    print(f"jaxplatoon: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _train(args) -> int:
+    from jaxplatoon.ppo import PRESETS
+    from jaxplatoon.ppo.run import train_run
+
+    changes = {"controller": args.controller}
+    for opt, fld in _OVERRIDES.items():
+        if getattr(args, opt) is not None:
+            changes[fld] = getattr(args, opt)
+    cfg = PRESETS[args.preset]
+    try:
+        if args.heterogeneous:
+            changes["platoon"] = cfg.platoon.replace(heterogeneous=True)
+        cfg = cfg.replace(**changes)
+    except ValueError as err:
+        return _error(str(err))
+    run_dir = Path(args.run_dir or f"runs/{cfg.controller}_{args.preset}_seed{args.seed}")
+    if (run_dir / "status.json").exists():
+        print(f"{run_dir} is complete (delete it or give --run-dir to train again):")
+        print((run_dir / "eval.md").read_text())
+        return 0
+    print(
+        f"training {cfg.controller} ({args.preset} preset): {cfg.num_updates} updates x "
+        f"{cfg.batch_size} transitions ({cfg.num_envs} platoons x {cfg.num_steps} steps), "
+        f"QP {cfg.qp_method}, estimator {cfg.estimator_kind}; run directory {run_dir}"
+    )
+    print("compiling (the first chunk includes jit compilation) ...", flush=True)
+    try:
+        train_run(cfg, run_dir, seed=args.seed, progress=lambda s: print(s, flush=True))
+    except ValueError as err:
+        return _error(str(err))
+    print(f"done: {run_dir}")
+    return 0
+
+
+def _evaluate(args) -> int:
+    import jax
+
+    from jaxplatoon.ppo import run
+
+    if args.run_dir is None:
+        from jaxplatoon.config import PlatoonConfig
+        from jaxplatoon.controllers import BUILTIN
+
+        if args.controller not in BUILTIN:
+            return _error(
+                f"unknown controller {args.controller!r}; built-in: {sorted(BUILTIN)} "
+                "(or give --run-dir)"
+            )
+        ev = run.evaluate_controllers(
+            {args.controller: args.controller}, PlatoonConfig(), jax.random.key(1234)
+        )
+        print(run.eval_markdown(ev))
+        return 0
+    try:
+        cfg, runner = run.load_run(args.run_dir)
+    except ValueError as err:
+        return _error(str(err))
+    ev = run.evaluate_controllers(
+        {cfg.controller: run.trained_policy(runner, cfg), "car_following": "car_following"},
+        cfg.platoon,
+        jax.random.key(1234),
+    )
+    print(run.eval_markdown(ev))
+    return 0
+
+
+def _si_eval(args) -> int:
+    import json
 
     import jax
 
-    import jaxplatoon as jp
+    from jaxplatoon.io import atomic_write_text
+    from jaxplatoon.si.evaluate import mse_table
 
-    print("jaxplatoon: the trainer is not built yet; running the car-following demo.")
-    params = jp.make_params()
-    t0 = time.perf_counter()
-    _, m = jp.simulate("car_following", params, jax.random.key(seed), num_platoons=platoons)
-    jax.block_until_ready(m)
-    el = time.perf_counter() - t0
-    print(
-        f"{platoons} platoons x {params.episode_steps} steps in {el:.2f} s (compile included): "
-        f"collisions {int(m['collision'].sum())}, mean return {float(m['return'].mean()):.1f}, "
-        f"mean CAV headway {float(m['mean_headway'].mean()):.2f} s"
-    )
+    if args.steps < 1 or args.platoons < 1:
+        return _error("--steps and --platoons must be >= 1")
+    rows = mse_table(jax.random.key(args.seed), steps=args.steps, num_platoons=args.platoons)
+    cols = [
+        "drivers",
+        "estimator",
+        "mse_vehicle_1",
+        "mse_vehicle_3",
+        "mse_vehicle_4",
+        "paper_vehicle_4",
+    ]
+    lines = [
+        "# Acceleration-prediction MSE (m^2/s^4), held-out 200-step rollouts",
+        "",
+        f"Online training: {args.steps} steps x {args.platoons} platoons of the training "
+        "scenario (head random walk, CAV car-following plus N(0, 0.5^2) exploration), paper "
+        "hyperparameters (Adam 1e-4, batch 256, buffer 10,000; per-platoon models buffer "
+        "2,000, batch 64; RLS forgetting 0.99, initial weights 0.5). "
+        f"Command: `python -m jaxplatoon si-eval --steps {args.steps} --platoons "
+        f"{args.platoons}`.",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
+    for r in rows:
+        cells = [f"{r[c]:.2e}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    out = Path(args.out)
+    atomic_write_text(out / "si_mse.json", json.dumps(rows, indent=2))
+    atomic_write_text(out / "si_mse.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
     return 0
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "train":
-        if args.platoons < 1:
-            build_parser().error("--platoons must be >= 1")
-        return _demo(args.platoons, args.seed)
+        return _train(args)
     if args.command == "evaluate":
-        import jax
-
-        import jaxplatoon as jp
-
-        base = jp.make_params()
-        for name, d in (("S1", jp.brake_ahead(vehicle=1)), ("S2", jp.surge_behind(vehicle=3))):
-            try:
-                _, m = jp.simulate(args.controller, jp.scenario_params(base, d), jax.random.key(0))
-            except ValueError as err:
-                print(f"jaxplatoon: error: {err}", file=sys.stderr)
-                return 2
-            print(
-                f"{name}: collision {bool(m['collision'][0])}, min spacing "
-                f"{[round(float(x), 2) for x in m['min_spacing'][0]]}"
-            )
-        return 0
-    return 2
+        return _evaluate(args)
+    return _si_eval(args)

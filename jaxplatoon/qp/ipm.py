@@ -332,13 +332,13 @@ def default_tol(dtype) -> float:
 
 
 def default_max_iter(dtype) -> int:
-    """Iteration cap: 8 in float32, 12 in float64.
+    """Iteration cap: 10 in float32, 12 in float64.
 
     Under vmap a batch runs until its slowest lane stops, so the cap sets the cost. The
-    polish needs only the active set, which 8 float32 iterations identify on the CBF-QPs
+    polish needs only the active set, which 10 float32 iterations identify on the CBF-QPs
     (the tests check the accuracy that results).
     """
-    return 8 if jnp.dtype(dtype) == jnp.float32 else 12
+    return 10 if jnp.dtype(dtype) == jnp.float32 else 12
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))

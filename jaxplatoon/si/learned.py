@@ -1,0 +1,144 @@
+"""Learning-based driver identification: a linear physics part plus an MLP bias (paper
+eq. "learning-based system identification", spec section 6).
+
+``F_hat(s, v, v_prev) = alpha1 (s - s*) - alpha2 (v - v*) + alpha3 (v_prev - v*)
++ zeta_psi(s, v, v_prev)``, the alphas explicit (the CBFs read them), zeta a tanh MLP
+(100 and 50 hidden units). Trained online with Adam on the MSE of the observed
+acceleration from a ring replay buffer. A small L2 penalty on zeta (``bias_l2``) keeps the
+linear part responsible for what it can explain, so the alphas stay the linearisation.
+
+Everything here is for one model; ``jax.vmap`` makes it one model per HDV position
+(drivers shared across platoons) or one per platoon and position (heterogeneous drivers).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxplatoon.si.replay import Replay, replay_add, replay_init, replay_sample
+
+
+@dataclass(frozen=True)
+class LearnedSIConfig:
+    """Hyperparameters of the physics-plus-MLP identification (authors' values)."""
+
+    hidden: tuple[int, ...] = (100, 50)
+    lr: float = 1e-4
+    batch: int = 256
+    buffer: int = 10_000
+    update_every: int = 1  # environment steps between Adam steps
+    bias_l2: float = 0.1
+    alpha_init: float = 1.0  # physics coefficients start at 1, as in the authors' code
+
+    def __post_init__(self):
+        for name in ("batch", "buffer", "update_every"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"LearnedSIConfig.{name} must be an integer >= 1, got {v!r}")
+        if not self.lr > 0:
+            raise ValueError(f"LearnedSIConfig.lr must be > 0, got {self.lr!r}")
+        if not self.bias_l2 >= 0:
+            raise ValueError(f"LearnedSIConfig.bias_l2 must be >= 0, got {self.bias_l2!r}")
+        if not all(isinstance(h, int) and h >= 1 for h in self.hidden):
+            raise ValueError(f"LearnedSIConfig.hidden must be positive integers, got {self.hidden}")
+
+
+class BiasMLP(nn.Module):
+    """zeta_psi: tanh MLP from normalised (s, v, v_prev) deviations to an acceleration."""
+
+    hidden: tuple[int, ...] = (100, 50)
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = nn.tanh(nn.Dense(h)(x))
+        return nn.Dense(1, kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "normal"))(
+            x
+        )[..., 0]
+
+
+class LearnedSIState(NamedTuple):
+    """Parameters, optimiser state and replay memory of one model."""
+
+    params: dict  # {"alpha": (3,), "mlp": flax params}
+    opt_state: optax.OptState
+    replay: Replay
+    steps: jax.Array  # int32 observation steps so far
+
+
+def features(s, v, v_prev, s_star, v_star):
+    """Deviations ``(s - s*, v - v*, v_prev - v*)`` stacked on the last axis."""
+    return jnp.stack([s - s_star, v - v_star, v_prev - v_star], axis=-1)
+
+
+def predict(params, x, s_star=20.0, v_star=15.0):
+    """F_hat for deviation features x (..., 3): the physics part plus the MLP bias."""
+    return physics(params["alpha"], x) + bias(params, x, s_star, v_star)
+
+
+def physics(alpha, x):
+    """``alpha1 ds - alpha2 dv + alpha3 dv_prev`` (m/s^2)."""
+    return alpha[0] * x[..., 0] - alpha[1] * x[..., 1] + alpha[2] * x[..., 2]
+
+
+def bias(params, x, s_star=20.0, v_star=15.0):
+    """zeta_psi on inputs scaled to order one (m/s^2)."""
+    scale = jnp.array([s_star, v_star, v_star], x.dtype)
+    layers = [params["mlp"]["params"][f"Dense_{i}"] for i in range(len(params["mlp"]["params"]))]
+    hidden = tuple(int(layer["kernel"].shape[-1]) for layer in layers[:-1])
+    return BiasMLP(hidden).apply(params["mlp"], x / scale)
+
+
+def _optimizer(cfg: LearnedSIConfig):
+    return optax.adam(cfg.lr)
+
+
+def init(key, cfg: LearnedSIConfig = LearnedSIConfig()) -> LearnedSIState:
+    """A fresh model: alphas at ``alpha_init``, a small random MLP, an empty buffer."""
+    mlp = BiasMLP(tuple(cfg.hidden)).init(key, jnp.zeros((1, 3)))
+    params = {"alpha": jnp.full((3,), cfg.alpha_init, jnp.float32), "mlp": mlp}
+    return LearnedSIState(
+        params=params,
+        opt_state=_optimizer(cfg).init(params),
+        replay=replay_init(cfg.buffer, 4),
+        steps=jnp.int32(0),
+    )
+
+
+def loss(params, x, y, bias_l2, s_star=20.0, v_star=15.0):
+    """MSE of the predicted acceleration plus ``bias_l2`` times the mean squared bias."""
+    b = bias(params, x, s_star, v_star)
+    pred = physics(params["alpha"], x) + b
+    return jnp.mean((pred - y) ** 2) + bias_l2 * jnp.mean(b**2)
+
+
+def observe(state: LearnedSIState, x, y, mask=None) -> LearnedSIState:
+    """Add transitions (features x (k, 3), observed accelerations y (k,)) to the buffer."""
+    rows = jnp.concatenate([x, y[:, None]], axis=-1)
+    return state._replace(replay=replay_add(state.replay, rows, mask), steps=state.steps + 1)
+
+
+def update(key, state: LearnedSIState, cfg: LearnedSIConfig, s_star=20.0, v_star=15.0):
+    """One Adam step on a minibatch from the buffer, every ``update_every`` steps, once the
+    buffer holds at least one batch. Returns ``(state, loss)``."""
+    batch = replay_sample(key, state.replay, cfg.batch)
+    x, y = batch[:, :3], batch[:, 3]
+    value, grads = jax.value_and_grad(loss)(state.params, x, y, cfg.bias_l2, s_star, v_star)
+    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    ready = (state.replay.count >= cfg.batch) & (state.steps % cfg.update_every == 0)
+    ready = ready & jnp.isfinite(value)
+
+    def pick(new, old):
+        return jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+
+    new_state = state._replace(
+        params=pick(params, state.params), opt_state=pick(opt_state, state.opt_state)
+    )
+    return new_state, value

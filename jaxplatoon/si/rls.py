@@ -1,0 +1,79 @@
+"""Recursive least squares on the three linear car-following features: the baseline.
+
+Model ``a = theta . phi`` with ``phi = (s - s*, -(v - v*), v_prev - v*)``, so theta is
+directly (alpha1, alpha2, alpha3). Exponential forgetting (factor 0.99), initial weights
+0.5, initial covariance ``p0 I``. A batch of k observations per step (one per platoon
+when the drivers are shared) is absorbed in information form,
+``P^-1 <- lam P^-1 + sum phi phi'``. The covariance is kept from winding up on
+uninformative (e.g. constant) data: forgetting is suspended while ``trace(P)`` exceeds
+``p_max``, so P and theta stay finite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+@dataclass(frozen=True)
+class RLSConfig:
+    """RLS hyperparameters (the authors' padasip settings where they exist)."""
+
+    forgetting: float = 0.99
+    w_init: float = 0.5
+    p0: float = 10.0
+    p_max: float = 1e4
+
+    def __post_init__(self):
+        if not 0 < self.forgetting <= 1:
+            raise ValueError(f"RLSConfig.forgetting must be in (0, 1], got {self.forgetting!r}")
+        if not self.p0 > 0:
+            raise ValueError(f"RLSConfig.p0 must be > 0, got {self.p0!r}")
+        if not self.p_max > self.p0 * 3:
+            raise ValueError(f"RLSConfig.p_max must be > 3 p0, got {self.p_max!r}")
+
+
+class RLSState(NamedTuple):
+    """Weights theta (3,) = (alpha1, alpha2, alpha3) and covariance P (3, 3)."""
+
+    theta: jax.Array
+    P: jax.Array
+
+
+def regressors(x):
+    """Features ``(ds, -dv, dv_prev)`` from deviation features ``(ds, dv, dv_prev)``."""
+    return x * jnp.array([1.0, -1.0, 1.0], x.dtype)
+
+
+def init(cfg: RLSConfig = RLSConfig()) -> RLSState:
+    """theta = w_init, P = p0 I."""
+    return RLSState(jnp.full((3,), cfg.w_init, jnp.float32), cfg.p0 * jnp.eye(3, dtype=jnp.float32))
+
+
+def predict(state: RLSState, x):
+    """Predicted acceleration for deviation features x (..., 3)."""
+    return regressors(x) @ state.theta
+
+
+def update(state: RLSState, x, y, cfg: RLSConfig = RLSConfig(), mask=None) -> RLSState:
+    """Absorb k observations (x (k, 3), y (k,)); rows with ``mask`` False are ignored.
+
+    With k = 1 this is the classical RLS recursion.
+    """
+    phi = regressors(x)
+    w = jnp.ones(y.shape, phi.dtype) if mask is None else mask.astype(phi.dtype)
+    P = state.P
+    lam = jnp.where(jnp.trace(P) > cfg.p_max, 1.0, cfg.forgetting)
+    # information form: P_new = (lam P^-1 + Phi' W Phi)^-1
+    #                 = P/lam - P Phi'(lam W^-1 + Phi P Phi')^-1 Phi P / lam, via 3x3 algebra
+    info = jnp.linalg.inv(P) * lam + (phi * w[:, None]).T @ phi
+    info = 0.5 * (info + info.T)
+    P_new = jnp.linalg.inv(info + 1e-9 * jnp.eye(3, dtype=P.dtype))
+    P_new = 0.5 * (P_new + P_new.T)
+    resid = y - phi @ state.theta
+    theta = state.theta + P_new @ ((phi * w[:, None]).T @ resid)
+    ok = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(P_new))
+    return RLSState(jnp.where(ok, theta, state.theta), jnp.where(ok, P_new, state.P))

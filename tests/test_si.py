@@ -1,0 +1,209 @@
+"""Driver identification: convergence to known coefficients, the MLP bias, per-platoon
+models, robustness on degenerate data, and the replay buffer."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxplatoon as jp
+from jaxplatoon import si
+from jaxplatoon.si import evaluate, learned, replay, rls
+
+TRUE = np.array([0.6 * 15 * np.pi / 30, 1.5, 0.9])  # OVM linearisation (0.9425, 1.5, 0.9)
+
+
+def _fit_learned(x, y, cfg, steps, key=jax.random.key(0)):
+    """Offline: fill the buffer with (x, y) and take ``steps`` Adam steps, jitted."""
+
+    @jax.jit
+    def run(key):
+        st = learned.init(key, cfg)
+        st = learned.observe(st, x, y)
+
+        def body(st, k):
+            st, loss = learned.update(k, st, cfg)
+            return st, loss
+
+        return jax.lax.scan(body, st, jax.random.split(key, steps))
+
+    return run(key)
+
+
+def _linear_data(key, n=4000, coef=(0.7, 1.2, 0.5), scale=(5.0, 3.0, 3.0)):
+    x = jax.random.normal(key, (n, 3)) * jnp.array(scale)
+    y = coef[0] * x[:, 0] - coef[1] * x[:, 1] + coef[2] * x[:, 2]
+    return x, y
+
+
+def test_rls_converges_to_linear_model_coefficients():
+    x, y = _linear_data(jax.random.key(0))
+    state = rls.init()
+
+    @jax.jit
+    def run(state):
+        def body(st, xy):
+            return rls.update(st, xy[0][None], xy[1][None]), None
+
+        return jax.lax.scan(body, state, (x, y))[0]
+
+    state = run(state)
+    np.testing.assert_allclose(state.theta, [0.7, 1.2, 0.5], atol=1e-3)
+
+
+def test_learned_alphas_converge_to_linear_model_coefficients():
+    x, y = _linear_data(jax.random.key(1))
+    cfg = learned.LearnedSIConfig(lr=3e-3, buffer=4000)
+    st, losses = _fit_learned(x, y, cfg, 3000)
+    np.testing.assert_allclose(st.params["alpha"], [0.7, 1.2, 0.5], atol=0.05)
+    assert float(losses[-100:].mean()) < 1e-2 * float(losses[:10].mean())
+
+
+def test_online_identification_of_ovm_near_equilibrium_approaches_true_linearisation():
+    cfg = jp.PlatoonConfig(head_noise_std=0.5)
+    params = jp.make_params(cfg)
+    run = jax.jit(
+        lambda k, kind, lc: evaluate.train_online(
+            k, kind, params, num_platoons=32, steps=1500, cav_noise=0.3, learned_cfg=lc
+        ),
+        static_argnums=(1, 2),
+    )
+    st_rls, _ = run(jax.random.key(0), "rls", si.LearnedSIConfig())
+    a_rls = np.asarray(si.alphas(st_rls, "rls"))
+    np.testing.assert_allclose(a_rls, np.broadcast_to(TRUE, a_rls.shape), atol=0.05)
+    st_l, _ = run(jax.random.key(0), "learned", si.LearnedSIConfig(lr=1e-2))
+    a_l = np.asarray(si.alphas(st_l, "learned"))
+    np.testing.assert_allclose(a_l, np.broadcast_to(TRUE, a_l.shape), atol=0.05)
+    # both predict the held-out accelerations far better than the untrained nominal model
+    mse = {
+        k: np.asarray(evaluate.prediction_mse(jax.random.key(9), s, k, params))
+        for k, s in (("rls", st_rls), ("learned", st_l), ("nominal", si.SIState(None)))
+    }
+    assert (mse["rls"] < 0.05 * mse["nominal"]).all()
+    assert (mse["learned"] < 0.05 * mse["nominal"]).all()
+
+
+def test_mlp_bias_beats_the_best_linear_fit_on_nonlinear_data():
+    # OVM far from equilibrium: the raised cosine is strongly nonlinear over 6..34 m
+    key = jax.random.key(2)
+    k1, k2, k3 = jax.random.split(key, 3)
+    n = 4000
+    s = jax.random.uniform(k1, (n,), minval=6.0, maxval=34.0)
+    v = jax.random.uniform(k2, (n,), minval=5.0, maxval=25.0)
+    vp = v + jax.random.uniform(k3, (n,), minval=-3.0, maxval=3.0)
+    p = jp.make_params().cf
+    p1 = jax.tree.map(lambda a: a[1], p)
+    y = jp.ovm(s, v, vp, p1)
+    x = learned.features(s, v, vp, 20.0, 15.0)
+    phi = np.asarray(rls.regressors(x))
+    coef, *_ = np.linalg.lstsq(phi, np.asarray(y), rcond=None)
+    mse_linear = float(np.mean((phi @ coef - np.asarray(y)) ** 2))
+    cfg = learned.LearnedSIConfig(lr=3e-3, buffer=n)
+    st, _ = _fit_learned(x, y, cfg, 4000)
+    mse_full = float(jnp.mean((learned.predict(st.params, x) - y) ** 2))
+    assert mse_full < 0.5 * mse_linear, (mse_full, mse_linear)
+
+
+@pytest.mark.parametrize("kind", ["rls", "learned"])
+def test_per_platoon_models_learn_each_drivers_behaviour(kind):
+    """Heterogeneous drivers, one model per platoon: the models differ, and each predicts
+    its own platoon's held-out accelerations better than its neighbour's model does."""
+    cfg = jp.PlatoonConfig(heterogeneous=True, head_noise_std=0.5)
+    B = 12
+    params = jax.vmap(lambda k: jp.make_params(cfg, key=k))(jax.random.split(jax.random.key(3), B))
+    lc = si.LearnedSIConfig(lr=1e-2, buffer=1000, batch=64)
+    st, _ = jax.jit(
+        lambda k: evaluate.train_online(
+            k,
+            kind,
+            params,
+            num_platoons=B,
+            steps=1500,
+            cav_noise=0.3,
+            per_platoon=True,
+            learned_cfg=lc,
+        )
+    )(jax.random.key(4))
+    a = np.asarray(si.alphas(st, kind))  # (B, n_pos, 3)
+    assert a.shape == (B, 3, 3)
+    assert a.std(axis=0).max() > 0.05
+    swapped = si.SIState(jax.tree.map(lambda x: jnp.roll(x, 1, axis=0), st.models))
+    mse = jax.jit(
+        lambda s: evaluate.prediction_mse(
+            jax.random.key(9), s, kind, params, num_platoons=B, per_platoon=True
+        )
+    )
+    own, other = np.asarray(mse(st)), np.asarray(mse(swapped))
+    assert (own < other).all(), (own, other)
+    assert own.mean() < 0.9 * other.mean()
+
+
+def test_identification_never_produces_nan_on_constant_data():
+    x = jnp.zeros((5000, 3))
+    y = jnp.zeros((5000,))
+
+    @jax.jit
+    def run_rls():
+        def body(st, xy):
+            return rls.update(st, xy[0][None], xy[1][None]), None
+
+        st = jax.lax.scan(body, rls.init(), (x, y))[0]
+        # and a constant non-zero regressor: singular information in two directions
+        xc = jnp.ones((5000, 3))
+        return jax.lax.scan(body, st, (xc, jnp.full((5000,), 0.3)))[0]
+
+    st = run_rls()
+    assert np.isfinite(np.asarray(st.theta)).all() and np.isfinite(np.asarray(st.P)).all()
+    assert float(jnp.trace(st.P)) <= 2 * rls.RLSConfig().p_max
+    st_l, losses = _fit_learned(x[:1000], y[:1000], learned.LearnedSIConfig(buffer=1000), 500)
+    assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree.leaves(st_l.params))
+    assert np.isfinite(np.asarray(losses)).all()
+
+
+def test_replay_ring_buffer_wraps_and_skips_masked_rows():
+    buf = replay.replay_init(5, 2)
+    add = jax.jit(replay.replay_add)
+    buf = add(buf, jnp.array([[1.0, 1], [2, 2], [3, 3]]), jnp.array([True, False, True]))
+    assert int(buf.count) == 2 and int(buf.ptr) == 2
+    np.testing.assert_array_equal(buf.data[:2, 0], [1.0, 3.0])
+    buf = add(buf, jnp.arange(8.0).reshape(4, 2), None)
+    assert int(buf.count) == 5 and int(buf.ptr) == 1
+    np.testing.assert_array_equal(buf.data[:, 0], [6.0, 3.0, 0.0, 2.0, 4.0])
+    with pytest.raises(ValueError, match="capacity"):
+        replay.replay_add(buf, jnp.zeros((6, 2)))
+
+
+def test_estimators_plug_into_the_safety_filter():
+    params = jp.scenario_params(jp.make_params(), jp.surge_behind(vehicle=3))
+    st = si.init(jax.random.key(0), "learned", 5, 2)
+    for kind, state in (("nominal", si.SIState(None)), ("learned", st), ("oracle", None)):
+
+        def est(s, p, kind=kind, state=state):
+            return si.estimate(state, kind, s, p)
+
+        pol = jp.safe_policy("car_following", estimator=est, method="exact")
+        _, m = jp.simulate(pol, params, jax.random.key(0), steps=100)
+        assert np.isfinite(np.asarray(m["min_h_cav"])).all()
+    eq = jp.equilibrium(params)
+    # the nominal model at equilibrium predicts zero acceleration
+    np.testing.assert_allclose(si.estimate(si.SIState(None), "nominal", eq, params), 0.0)
+    with pytest.raises(ValueError, match="estimator"):
+        si.init(jax.random.key(0), "kalman", 5, 2)
+
+
+def test_per_platoon_learned_memory_at_4096_platoons_is_bounded():
+    shapes = jax.eval_shape(
+        lambda k: si.init(
+            k,
+            "learned",
+            5,
+            2,
+            num_platoons=4096,
+            per_platoon=True,
+            learned_cfg=si.LearnedSIConfig(buffer=10_000),
+        ),
+        jax.random.key(0),
+    )
+    nbytes = sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shapes))
+    print(f"per-platoon learned SI at 4096 platoons: {nbytes / 2**30:.2f} GiB")
+    assert nbytes < 4 * 2**30
