@@ -15,7 +15,7 @@ train: $(STAMP)
 	$(PY) -m jaxplatoon train $(ARGS)
 
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest -n 2 -q tests
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py

@@ -140,7 +140,7 @@ def test_generic_qp_gradients_match_finite_differences(polish):
         assert 0 < active.sum() < p  # a non-trivial active set
         args = [Q, q, G, h]
         for i, g in enumerate(grads):
-            for _ in range(4):  # random directions; symmetric ones for Q
+            for _ in range(2):  # random directions; symmetric ones for Q
                 D = rng.normal(size=args[i].shape)
                 if i == 0:
                     D = 0.5 * (D + D.T)

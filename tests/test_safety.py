@@ -124,51 +124,57 @@ def test_infeasible_gives_full_braking_a_flag_and_zero_gradient():
         assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g_th))
 
 
-def _adversarial(kind):
+ADVERSARIES = ("full_throttle", "bang_bang", "random")
+
+
+def _adversarial(code):
+    """Policy ``code`` (traced): 0 full throttle, 1 bang-bang every second, 2 uniform random."""
+
     def policy(key, obs, state, params):
         del obs, params
-        if kind == "full_throttle":
-            u = jnp.float32(5.0)
-        elif kind == "bang_bang":
-            u = jnp.where((state.t // 10) % 2 == 0, 5.0, -5.0)
-        else:
-            u = jax.random.uniform(key, (), minval=-5.0, maxval=5.0)
-        return u, {}
+        bang = jnp.where((state.t // 10) % 2 == 0, 5.0, -5.0)
+        rand = jax.random.uniform(key, (), minval=-5.0, maxval=5.0)
+        return jnp.select([code == 0, code == 1], [5.0, bang], rand), {}
 
     return policy
 
 
-@pytest.mark.parametrize("kind", ["full_throttle", "bang_bang", "random"])
-def test_forward_invariance_of_the_cav_safe_set(kind):
-    """With the true HDV model in the CBFs, an adversarial CAV behind the filter keeps
-    h_c >= 0 at every step that follows a feasible QP, across S1 braking of the head or
-    HDV 1 at 1..5 m/s^2 for 1..8 s windows; no episode without infeasible steps collides."""
+def test_forward_invariance_of_the_cav_safe_set():
+    """With the true HDV model in the CBFs, an adversarial CAV (full throttle, bang-bang,
+    random) behind the IPM filter keeps h_c >= 0 at every step that follows a feasible QP,
+    across S1 braking of the head or HDV 1 at 1..5 m/s^2 for 1..8 s windows; no episode
+    without infeasible steps collides."""
     mags = jnp.linspace(1.0, 5.0, 9)
     durs = jnp.linspace(1.0, 8.0, 15)
-    veh = jnp.array([0, 1])
-    V, M, D = jnp.meshgrid(veh, mags, durs, indexing="ij")
+    V, M, D, K = jnp.meshgrid(jnp.array([0, 1]), mags, durs, jnp.arange(3), indexing="ij")
     dist = jax.vmap(jp.grid_cell, in_axes=(0, 0, 0, None))(V.ravel(), M.ravel(), D.ravel(), -1.0)
     B = V.size
     base = jp.scenario_params(PARAMS, jp.no_disturbance())
     params = jax.tree.map(lambda x: jnp.broadcast_to(x, (B, *jnp.shape(x))), base)
     params = params.replace(disturbance=dist)
-    traj, m = jp.simulate(
-        jp.safe_policy(_adversarial(kind)),
-        params,
-        jax.random.key(1),
-        num_platoons=B,
-        batched_params=True,
-    )
+
+    @jax.jit
+    def run(keys, params, codes):
+        def one(k, p, code):
+            return jp.rollout(jp.safe_policy(_adversarial(code)), k, p, 400)
+
+        return jax.vmap(one)(keys, params, codes)
+
+    traj = run(jax.random.split(jax.random.key(1), B), params, K.ravel())
     h_c = np.asarray(traj.s[:, :, 2] - 0.3 * traj.v[:, :, 2])  # (B, T+1)
     infeasible = np.asarray(traj.extras["infeasible"])  # (B, T)
     feasible_so_far = np.cumsum(infeasible, axis=1) == 0
+    collided = (np.asarray(traj.s)[:, :, 1:] <= 0).any(axis=(1, 2))
     assert h_c[:, 0].min() > 0
     assert h_c[:, 1:][feasible_so_far].min() >= -1e-4
-    assert not np.asarray(m["collision"])[infeasible.sum(1) == 0].any()
-    print(
-        f"{kind}: {B} episodes, {int(infeasible.sum())} infeasible steps, min h_c {h_c.min():.4f}"
-    )
-    assert B >= 250
+    assert not collided[infeasible.sum(1) == 0].any()
+    for code, name in enumerate(ADVERSARIES):
+        sel = np.asarray(K.ravel()) == code
+        print(
+            f"{name}: {sel.sum()} episodes, {int(infeasible[sel].sum())} infeasible steps, "
+            f"min h_c {h_c[sel].min():.4f}"
+        )
+    assert B >= 750
 
 
 def test_follower_cbfs_raise_the_minimum_follower_spacing_in_s2():

@@ -400,6 +400,7 @@ def make_trainer(config: TrainConfig):
             "value_loss": v_loss,
             "entropy": entropy,
             "ratio_mean": ratio.mean(),
+            "ratio_max_dev": jnp.max(jnp.abs(ratio - 1.0)),
             "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(),
         }
 
@@ -438,7 +439,7 @@ def make_trainer(config: TrainConfig):
                 )
                 updates, opt_state = tx.update(grads, opt_state, params)
                 params = optax.apply_updates(params, updates)
-                aux["grad_norm"] = optax.global_norm(grads)
+                aux["grad_norm"] = optax.tree.norm(grads)
                 return (params, opt_state), aux
 
             return jax.lax.scan(minibatch, (params, opt_state), (mbs, idx_mb))
@@ -463,7 +464,7 @@ def make_trainer(config: TrainConfig):
             "k_cav": k_gain.k_cav,
             "k_feas": k_gain.k_feas,
             **{k: v.mean() for k, v in aux.items()},
-            "ratio_first": aux["ratio_mean"][0, 0],
+            "ratio_first_max_dev": aux["ratio_max_dev"][0, 0],
         }
         runner = runner._replace(
             params=params, opt_state=opt_state, key=key, update=runner.update + 1

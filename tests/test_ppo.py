@@ -1,0 +1,188 @@
+"""The trainer: the PPO ratio, gradients through the safety layer, learning, safety during
+training, determinism, resume, and vmapped seeds."""
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxplatoon as jp
+from jaxplatoon import cbf
+from jaxplatoon.ppo import TrainConfig, make_train, make_trainer, policy_mean
+from jaxplatoon.ppo.run import load_run, train_run
+
+SMALL = TrainConfig(
+    num_envs=16,
+    num_steps=64,
+    total_timesteps=16 * 64 * 4,
+    update_epochs=2,
+    num_minibatches=4,
+    qp_method="exact",
+    updates_per_chunk=2,
+)
+
+
+def _leaves_equal(a, b):
+    return all(
+        np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+@pytest.mark.parametrize("qp", ["ipm", "exact"])
+def test_ppo_ratio_is_one_before_the_first_update(qp):
+    init, update = make_trainer(SMALL.replace(qp_method=qp))
+    _, m = jax.jit(update)(jax.jit(init)(jax.random.key(0)))
+    assert float(m["ratio_first_max_dev"]) <= 1e-5
+
+
+@pytest.mark.parametrize("qp", ["ipm", "exact"])
+def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
+    cfg = SMALL.replace(qp_method=qp)
+    init, _ = make_trainer(cfg)
+    params = jax.jit(init)(jax.random.key(0)).params
+    p = jp.make_params()
+    f_hat = jnp.zeros(5)
+
+    def grads_at(st):
+        obs = jp.observation(st, p)
+        return jax.jit(jax.grad(lambda prm: policy_mean(prm, obs, st.s, st.v, f_hat, p, cfg)[1]))(
+            params
+        )
+
+    def flat(tree):
+        return np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
+
+    eq = jp.equilibrium(p)
+    # CAV 4 m behind its leader: h_c < 0, the CAV CBF binds and mu_s depends on k_cav
+    g_bind = grads_at(eq.replace(s=eq.s.at[2].set(4.0)))
+    # at equilibrium nothing binds: mu_s = mu and the gradient is the actor's
+    g_free = grads_at(eq)
+    for g in (g_bind, g_free):
+        assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(g))
+    assert np.abs(flat(g_bind["cbf"])).max() > 0.1
+    assert np.abs(flat(g_bind["actor"])).max() < 1e-6  # the binding constraint blocks it
+    assert np.abs(flat(g_free["actor"])).max() > 1e-3
+    assert np.abs(flat(g_free["cbf"])).max() < 1e-6
+
+
+def test_training_updates_cbf_gains_and_stays_finite():
+    train = jax.jit(make_train(SMALL))
+    runner, m = train(jax.random.key(1))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(runner.params))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(m))
+    init_raw = cbf.init_cbf_params(2)
+    assert not np.allclose(runner.params["cbf"].raw_cav, init_raw.raw_cav)
+    k = cbf.gains(runner.params["cbf"], 0.1)
+    assert 0 < float(k.k_cav) <= 10.0
+
+
+def test_short_safe_rl_si_training_improves_the_return_and_keeps_h_c_nonnegative():
+    cfg = SMALL.replace(
+        num_envs=32,
+        num_steps=128,
+        total_timesteps=32 * 128 * 24,
+        update_epochs=4,
+        num_minibatches=8,
+    )
+    runner, m = jax.jit(make_train(cfg))(jax.random.key(0))
+    rets = np.asarray(m["mean_return"])[np.asarray(m["episodes"]) > 0]
+    assert len(rets) >= 5
+    assert rets[-3:].mean() > rets[0] + 200, rets
+    # the CAV safe set is never left during training where the QP was feasible
+    assert int(np.asarray(m["infeasible"]).sum()) == 0
+    assert float(np.asarray(m["min_h_cav"]).min()) >= -1e-4
+    assert int(np.asarray(m["collisions"]).sum()) == 0
+
+
+def test_same_seed_same_result():
+    train = jax.jit(make_train(SMALL))
+    r1, m1 = train(jax.random.key(3))
+    r2, m2 = train(jax.random.key(3))
+    assert _leaves_equal(r1.params, r2.params) and _leaves_equal(m1, m2)
+    r3, _ = train(jax.random.key(4))
+    assert not _leaves_equal(r1.params, r3.params)
+
+
+def test_vmapped_seeds_equal_seeds_run_one_by_one():
+    train = make_train(SMALL.replace(controller="ppo"))
+    keys = jax.random.split(jax.random.key(5), 2)
+    rv, mv = jax.jit(jax.vmap(train))(keys)
+    for i in range(2):
+        ri, mi = jax.jit(train)(keys[i])
+        for a, b in zip(jax.tree.leaves(rv.params), jax.tree.leaves(ri.params), strict=True):
+            np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(mv["mean_step_reward"])[i],
+            np.asarray(mi["mean_step_reward"]),
+            rtol=1e-4,
+            atol=1e-4,
+        )
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    cfg = SMALL.replace(total_timesteps=16 * 64 * 6)
+    full, rows_full = train_run(
+        cfg, tmp_path / "full", seed=7, progress=lambda s: None, evaluate_at_end=False
+    )
+    # interrupted after 2 updates (one checkpoint), then started again
+    _, rows_part = train_run(
+        cfg,
+        tmp_path / "part",
+        seed=7,
+        progress=lambda s: None,
+        stop_after_updates=2,
+        evaluate_at_end=False,
+    )
+    assert len(rows_part) == 2
+    assert not (tmp_path / "part" / "status.json").exists()
+    resumed, rows = train_run(
+        cfg, tmp_path / "part", seed=7, progress=lambda s: None, evaluate_at_end=False
+    )
+    assert _leaves_equal(full.params, resumed.params)
+    assert _leaves_equal(full.si_state, resumed.si_state)
+    assert rows == rows_full
+    lines = (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["update"] for x in lines] == [1, 2, 3, 4, 5, 6]
+    cfg2, restored = load_run(tmp_path / "part")
+    assert cfg2 == cfg and _leaves_equal(restored.params, full.params)
+    with pytest.raises(ValueError, match="different configuration"):
+        train_run(cfg.replace(lr=1e-3), tmp_path / "part", seed=7, progress=lambda s: None)
+
+
+def test_train_config_validation():
+    with pytest.raises(ValueError, match="TrainConfig.controller"):
+        TrainConfig(controller="car_following")
+    with pytest.raises(ValueError, match="TrainConfig.num_minibatches"):
+        TrainConfig(num_envs=10, num_steps=10, num_minibatches=3)
+    with pytest.raises(ValueError, match="TrainConfig.gamma"):
+        TrainConfig(gamma=1.5)
+    with pytest.raises(ValueError, match="TrainConfig.qp_method"):
+        TrainConfig(qp_method="osqp")
+
+
+def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path):
+    def run(*args):
+        return subprocess.run(
+            [sys.executable, "-m", "jaxplatoon", *args],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+        )
+
+    for args in (
+        ["train", "--num-envs", "0"],
+        ["train", "--controller", "dqn"],
+        ["train", "--gamma", "2"],
+        ["evaluate", "--run-dir", str(tmp_path / "none")],
+        ["frobnicate"],
+    ):
+        r = run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = run("train", "--help")
+    assert r.returncode == 0 and "--preset" in r.stdout and "run directory" in r.stdout
