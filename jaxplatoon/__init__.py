@@ -1,6 +1,6 @@
 """jaxplatoon: safe reinforcement learning for mixed-autonomy platoons, in JAX."""
 
-from jaxplatoon import cbf, qp
+from jaxplatoon import cbf, qp, si
 from jaxplatoon.car_following import (
     IDMParams,
     OVMParams,
