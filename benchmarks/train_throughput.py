@@ -16,6 +16,9 @@ updates and extrapolates, marked as such.
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import sys
 import time
 
 import jax
@@ -71,34 +74,39 @@ def main():
     ap.add_argument("--updates", type=int, default=None, help="updates per run (default: all)")
     ap.add_argument("--seeds", default="1,8")
     ap.add_argument("--qp", default="ipm", help="QP method of the safety layer")
+    ap.add_argument("--one", nargs=2, metavar=("CONTROLLER", "SEEDS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.one:  # one configuration, in its own process
+        print(json.dumps(bench(args.one[0], int(args.one[1]), args.qp, args.updates)))
+        return
     meta = machine()
     rows = []
     for controller in ("ppo", "safe_rl", "safe_rl_si"):
         for seeds in [int(s) for s in args.seeds.split(",")]:
-            row = bench(controller, seeds, args.qp, args.updates)
+            # each configuration runs in a fresh process: its own compile, no shared state
+            cmd = [sys.executable, __file__, "--one", controller, str(seeds), "--qp", args.qp]
+            if args.updates is not None:
+                cmd += ["--updates", str(args.updates)]
+            out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+            row = json.loads(out.strip().splitlines()[-1])
             rows.append(row)
             print(row, flush=True)
+            write(meta, rows)  # after every row, so an interrupted run keeps its table
+
+
+def write(meta, rows):
     save(
         "train_throughput",
         meta,
         rows,
-        [
-            "controller",
-            "qp",
-            "seeds",
-            "updates_run",
-            "env_steps_per_s",
-            "ratio_to_authors",
-            "paper_budget_s",
-            "extrapolated",
-            "compile_s",
-        ],
+        ["controller", "qp", "seeds", "updates_run", "env_steps_per_s", "ratio_to_authors",
+         "paper_budget_s", "extrapolated", "compile_s"],
         notes=(
             "Paper preset: 4 platoons x 512 steps per update, 10 epochs, minibatch 64; "
             "paper_budget_s = seconds to 200,000 environment steps per seed (compile "
-            "excluded). ratio_to_authors: against the authors' PyTorch figures quoted in the "
-            "spec (30 steps/s with safety layer and SI, 1,600 without), not measured here."
+            "excluded), extrapolated from updates_run of the 97 updates where marked. "
+            "ratio_to_authors: against the authors' PyTorch figures quoted in the spec (30 "
+            "steps/s with safety layer and SI, 1,600 without), not measured here."
         ),
     )
 
