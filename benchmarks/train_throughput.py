@@ -99,8 +99,17 @@ def write(meta, rows):
         "train_throughput",
         meta,
         rows,
-        ["controller", "qp", "seeds", "updates_run", "env_steps_per_s", "ratio_to_authors",
-         "paper_budget_s", "extrapolated", "compile_s"],
+        [
+            "controller",
+            "qp",
+            "seeds",
+            "updates_run",
+            "env_steps_per_s",
+            "ratio_to_authors",
+            "paper_budget_s",
+            "extrapolated",
+            "compile_s",
+        ],
         notes=(
             "Paper preset: 4 platoons x 512 steps per update, 10 epochs, minibatch 64; "
             "paper_budget_s = seconds to 200,000 environment steps per seed (compile "
