@@ -60,8 +60,7 @@ def train_online(
         k_pol, k_env, k_si = jax.random.split(k, 3)
         u = _actions(k_pol, states, params, p_axis, cav_noise)
         step = jax.vmap(env.step, in_axes=(0, 0, 0, p_axis))
-        _, nxt, _, term, trunc, info = step(jax.random.split(k_env, B), states, u, params)
-        done = term | trunc
+        _, nxt, _, term, _, info = step(jax.random.split(k_env, B), states, u, params)
         x, y = jax.vmap(
             lambda st, a, p: si.transitions(st.s, st.v, st.v + p.dt * a, p), in_axes=(0, 0, p_axis)
         )(states, info["accel"], params)
@@ -100,7 +99,6 @@ def train_online(
                 v_star=params.v_star,
                 **opts,
             )
-        del done
         return (nxt, si_state), loss
 
     (_, si_state), losses = jax.lax.scan(body, (states, si_state), jax.random.split(k_run, steps))
