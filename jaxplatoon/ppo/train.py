@@ -314,29 +314,17 @@ def make_trainer(config: TrainConfig):
             lambda s, v, acc, ep: si.transitions(s, v, v + ep.dt * acc, ep),
             in_axes=(0, 0, 0, p_axis),
         )(st0.s, st0.v, info["accel"], env_params)
-        mask = ~term
-        opts = dict(learned_cfg=config.learned_si, s_star=pc.s_star, v_star=pc.v_star)
-        if per_platoon:
-
-            def one(kk, models, xi, yi, mi):
-                out, _ = si.observe(
-                    kk, si.SIState(models), kind, xi[:, None], yi[:, None], mi[None], **opts
-                )
-                return out.models
-
-            si_state = si.SIState(
-                jax.vmap(one)(jax.random.split(k_si, B), runner.si_state.models, x, y, mask)
-            )
-        else:
-            si_state, _ = si.observe(
-                k_si,
-                runner.si_state,
-                kind,
-                jnp.swapaxes(x, 0, 1),
-                jnp.swapaxes(y, 0, 1),
-                mask,
-                **opts,
-            )
+        si_state, _ = si.observe_platoons(
+            k_si,
+            runner.si_state,
+            kind,
+            x,
+            y,
+            ~term,
+            per_platoon=per_platoon,
+            params=env_params,
+            learned_cfg=config.learned_si,
+        )
         ep_return = runner.ep_return + reward
         done = term | trunc
         tr = Transition(

@@ -74,14 +74,18 @@ def init(
     return SIState(one(key))
 
 
+def _features(s, v, params):
+    """Deviation features ``(s_j - s*, v_j - v*, v_{j-1} - v*)`` per position, (n_pos, 3)."""
+    pos = jnp.array(positions(params.n, params.cav))
+    return jnp.stack(
+        [s[pos] - params.s_star, v[pos] - params.v_star, v[pos - 1] - params.v_star], axis=-1
+    )
+
+
 def transitions(s, v, v_next, params):
     """Per position: deviation features (n_pos, 3) and observed accelerations (n_pos,)."""
     pos = jnp.array(positions(params.n, params.cav))
-    x = jnp.stack(
-        [s[pos] - params.s_star, v[pos] - params.v_star, v[pos - 1] - params.v_star], axis=-1
-    )
-    y = (v_next[pos] - v[pos]) / params.dt
-    return x, y
+    return _features(s, v, params), (v_next[pos] - v[pos]) / params.dt
 
 
 def observe(
@@ -119,6 +123,56 @@ def observe(
     return SIState(models), loss
 
 
+def observe_platoons(
+    key,
+    si: SIState,
+    kind,
+    x,
+    y,
+    mask,
+    *,
+    per_platoon: bool,
+    params,
+    learned_cfg=LearnedSIConfig(),
+    rls_cfg=RLSConfig(),
+):
+    """One step of every platoon's transitions: x (B, n_pos, 3), y (B, n_pos), mask (B,).
+
+    Shared models see all B transitions at once; per-platoon models (a leading platoon
+    axis on ``si`` and on ``params``) each see their own one. Returns ``(si, loss (n_pos,))``.
+    """
+    opts = dict(learned_cfg=learned_cfg, rls_cfg=rls_cfg)
+    if not per_platoon:
+        return observe(
+            key,
+            si,
+            kind,
+            jnp.swapaxes(x, 0, 1),
+            jnp.swapaxes(y, 0, 1),
+            mask,
+            s_star=params.s_star,
+            v_star=params.v_star,
+            **opts,
+        )
+
+    def one(k, models, xi, yi, mi, p):
+        out, loss = observe(
+            k,
+            SIState(models),
+            kind,
+            xi[:, None],
+            yi[:, None],
+            mi[None],
+            s_star=p.s_star,
+            v_star=p.v_star,
+            **opts,
+        )
+        return out.models, loss
+
+    models, loss = jax.vmap(one)(jax.random.split(key, x.shape[0]), si.models, x, y, mask, params)
+    return SIState(models), jnp.mean(loss, axis=0)
+
+
 def model_predict(si: SIState, kind, x, s_star=20.0, v_star=15.0):
     """Predicted accelerations (n_pos, ...) for features x (n_pos, ..., 3)."""
     if kind == "nominal":
@@ -137,10 +191,7 @@ def estimate(si: SIState, kind: str, state, params) -> jax.Array:
 
         return true_accelerations(state, params)
     pos = jnp.array(positions(params.n, params.cav))
-    s, v = state.s, state.v
-    x = jnp.stack(
-        [s[pos] - params.s_star, v[pos] - params.v_star, v[pos - 1] - params.v_star], axis=-1
-    )
+    x = _features(state.s, state.v, params)
     pred = model_predict(si, kind, x, params.s_star, params.v_star)
     return jnp.zeros((params.n,), pred.dtype).at[pos].set(pred)
 
@@ -170,6 +221,7 @@ __all__ = [
     "memory_bytes",
     "model_predict",
     "observe",
+    "observe_platoons",
     "positions",
     "transitions",
 ]

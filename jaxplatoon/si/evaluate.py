@@ -66,39 +66,9 @@ def train_online(
         )(states, info["accel"], params)
         # x (B, n_pos, 3), y (B, n_pos); a terminal step's acceleration is still observed,
         # but a collision corrupts it, so those rows are dropped
-        mask = ~term
-        if per_platoon:
-
-            def one(kk, models, xi, yi, mi, p):
-                out, loss = si.observe(
-                    kk,
-                    si.SIState(models),
-                    kind,
-                    xi[:, None],
-                    yi[:, None],
-                    mi[None],
-                    s_star=p.s_star,
-                    v_star=p.v_star,
-                    **opts,
-                )
-                return out.models, loss
-
-            models, loss = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, p_axis))(
-                jax.random.split(k_si, B), si_state.models, x, y, mask, params
-            )
-            si_state, loss = si.SIState(models), jnp.mean(loss, axis=0)
-        else:
-            si_state, loss = si.observe(
-                k_si,
-                si_state,
-                kind,
-                jnp.swapaxes(x, 0, 1),
-                jnp.swapaxes(y, 0, 1),
-                mask,
-                s_star=params.s_star,
-                v_star=params.v_star,
-                **opts,
-            )
+        si_state, loss = si.observe_platoons(
+            k_si, si_state, kind, x, y, ~term, per_platoon=per_platoon, params=params, **opts
+        )
         return (nxt, si_state), loss
 
     (_, si_state), losses = jax.lax.scan(body, (states, si_state), jax.random.split(k_run, steps))
