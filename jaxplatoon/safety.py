@@ -84,19 +84,19 @@ def safety_filter(
         ub_cbf=jnp.where(infeasible, terms.a_max, terms.ub_cbf),
         ub_feas=jnp.where(infeasible, terms.a_max, terms.ub_feas),
     )
-    Q, q, G, h = cbf.qp_matrices(safe_terms, u_rl)
     converged, iterations = jnp.bool_(True), jnp.int32(0)
     if method == "exact":
         u_qp = cbf.solve_exact(safe_terms, u_rl)
         w = jnp.concatenate([(u_qp - u_rl)[None], cbf.slacks(safe_terms, u_qp)])
     else:
+        Q, q, G, h = cbf.qp_matrices(safe_terms, u_rl)
         w, status = solve_qp(Q, q, G, h, method=method, return_info=True, **solver_options)
         u_qp = u_rl + w[0]
         if status is not None:
             converged, iterations = status.converged, status.iterations
     u = jnp.where(infeasible, terms.a_min, u_qp)
     w = jnp.where(infeasible, jnp.concatenate([(terms.a_min - u_rl)[None], w[1:]]), w)
-    Q, q, G, h = cbf.qp_matrices(terms, u_rl)
+    _, _, G, h = cbf.qp_matrices(terms, u_rl)  # margins against the true constraints
     info = SafetyInfo(
         u_safe=u - u_rl,
         slack=w[1:],

@@ -238,7 +238,7 @@ def make_trainer(config: TrainConfig):
 
     def schedule(count):
         frac = 1.0 - (count // n_sgd) / num_updates
-        return config.lr * frac if config.anneal_lr else config.lr
+        return config.lr * frac
 
     tx = optax.chain(
         optax.clip_by_global_norm(config.max_grad_norm),
@@ -294,9 +294,8 @@ def make_trainer(config: TrainConfig):
             value = Critic().apply(params["critic"], obs)
             return f_hat, a, logp, u, infeasible, u_safe, h_c, value
 
-        models_axis = 0 if per_platoon else None
         f_hat, a, logp, u, infeasible, u_safe, h_c, value = jax.vmap(
-            act, in_axes=(0, 0, 0, p_axis, models_axis)
+            act, in_axes=(0, 0, 0, p_axis, p_axis)
         )(
             jax.random.split(k_act, B),
             runner.obs,
