@@ -29,10 +29,7 @@ from jaxplatoon.qp import solve_qp  # noqa: E402
 
 
 def surrogate(t):
-    inf = cbf.is_infeasible(t)
-    return t._replace(
-        ub_cbf=jnp.where(inf, t.a_max, t.ub_cbf), ub_feas=jnp.where(inf, t.a_max, t.ub_feas)
-    )
+    return cbf.feasible_surrogate(t)[0]
 
 
 def qp_inputs(t, u):

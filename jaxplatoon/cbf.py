@@ -134,6 +134,24 @@ def is_infeasible(t: CBFTerms) -> jax.Array:
     return upper_bound(t) < t.a_min
 
 
+def feasible_surrogate(t: CBFTerms) -> tuple[CBFTerms, jax.Array]:
+    """The infeasible-QP fallback, part one: ``(terms, infeasible)`` where infeasible lanes'
+    hard upper bounds are relaxed to a_max, a well-posed QP that keeps solvers and their
+    gradients finite. Its answer is discarded there: :func:`fallback_action`."""
+    infeasible = is_infeasible(t)
+    relaxed = t._replace(
+        ub_cbf=jnp.where(infeasible, t.a_max, t.ub_cbf),
+        ub_feas=jnp.where(infeasible, t.a_max, t.ub_feas),
+    )
+    return relaxed, infeasible
+
+
+def fallback_action(t: CBFTerms, infeasible, u) -> jax.Array:
+    """The infeasible-QP fallback, part two: full braking ``a_min`` (the best effort for
+    h_c) where the QP is infeasible, with zero gradient; ``u`` elsewhere."""
+    return jnp.where(infeasible, t.a_min, u)
+
+
 def qp_matrices(t: CBFTerms, u_rl, b=None):
     """The generic QP ``(Q, q, G, h)`` in ``w = (u_safe, sigma)``, with m = 1 + n_f and
     p = n_f + 4 rows (CAV, followers, feasibility, upper actuator, lower actuator)."""

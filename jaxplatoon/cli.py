@@ -32,6 +32,13 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxplatoon", description="Safe RL for mixed-autonomy platoons in JAX.")
+    p.add_argument(
+        "--watchdog",
+        type=float,
+        metavar="SECONDS",
+        help="dump every thread's Python stack to stderr each SECONDS (faulthandler), "
+        "to see where a run that seems stuck is waiting",
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     t = sub.add_parser(
         "train",
@@ -63,7 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--update-epochs", type=int, help="PPO epochs per update")
     t.add_argument("--num-minibatches", type=int, help="minibatches per epoch")
     t.add_argument("--lr", type=float, help="Adam learning rate (linearly decayed)")
-    t.add_argument("--qp", choices=["ipm", "exact", "qpax"], help="QP solver of the safety layer")
+    t.add_argument(
+        "--qp",
+        choices=["ipm", "exact", "qpax"],
+        help="QP solver of the safety layer (qpax: comparison only, it calls LAPACK)",
+    )
     t.add_argument(
         "--estimator",
         choices=["oracle", "nominal", "rls", "learned"],
@@ -207,8 +218,18 @@ def _si_eval(args) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.command == "train":
-        return _train(args)
-    if args.command == "evaluate":
-        return _evaluate(args)
-    return _si_eval(args)
+    if args.watchdog is not None:
+        if not args.watchdog > 0:
+            return _error(f"--watchdog must be > 0 seconds, got {args.watchdog}")
+        import faulthandler
+
+        faulthandler.dump_traceback_later(args.watchdog, repeat=True, file=sys.stderr)
+    try:
+        if args.command == "train":
+            return _train(args)
+        if args.command == "evaluate":
+            return _evaluate(args)
+        return _si_eval(args)
+    finally:
+        if args.watchdog is not None:
+            faulthandler.cancel_dump_traceback_later()  # never fire during shutdown

@@ -77,13 +77,7 @@ def safety_filter(
         params.a_max,
         followers,
     )
-    infeasible = cbf.is_infeasible(terms)
-    # A well-posed surrogate in infeasible lanes keeps the solver and its gradient finite;
-    # its answer is discarded below.
-    safe_terms = terms._replace(
-        ub_cbf=jnp.where(infeasible, terms.a_max, terms.ub_cbf),
-        ub_feas=jnp.where(infeasible, terms.a_max, terms.ub_feas),
-    )
+    safe_terms, infeasible = cbf.feasible_surrogate(terms)
     converged, iterations = jnp.bool_(True), jnp.int32(0)
     if method == "exact":
         u_qp = cbf.solve_exact(safe_terms, u_rl)
@@ -94,7 +88,7 @@ def safety_filter(
         u_qp = u_rl + w[0]
         if status is not None:
             converged, iterations = status.converged, status.iterations
-    u = jnp.where(infeasible, terms.a_min, u_qp)
+    u = cbf.fallback_action(terms, infeasible, u_qp)
     w = jnp.where(infeasible, jnp.concatenate([(terms.a_min - u_rl)[None], w[1:]]), w)
     _, _, G, h = cbf.qp_matrices(terms, u_rl)  # margins against the true constraints
     info = SafetyInfo(
@@ -110,37 +104,87 @@ def safety_filter(
     return u, info
 
 
-def safe_policy(base, theta_cbf=None, *, estimator="oracle", method="ipm", followers=True):
-    """Wrap a controller so its action passes through the safety filter.
+def safe_action(theta_cbf: cbf.CBFParams, u, state, f_hat, params, method: str = "ipm", **options):
+    """An action through the safety layer: ``(u_executed, SafetyInfo)``.
+
+    The one path every caller takes (:func:`safe_policy`, the trainer's safe mean and
+    executed action, a trained policy): theta_cbf mapped to its gains
+    (:func:`jaxplatoon.cbf.gains`), then :func:`safety_filter` with ``method``.
+    Differentiable in ``theta_cbf``, ``u``, ``state`` and ``f_hat``.
+    """
+    k = cbf.gains(theta_cbf, params.dt)
+    return safety_filter(u, state, f_hat, k, params, method=method, **options)
+
+
+def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None):
+    """The identity filter (PPO without a safety layer): ``u`` saturated to the actuator box,
+    with the same :class:`SafetyInfo` fields (nothing infeasible, no slack)."""
+    del theta_cbf, f_hat, method
+    u = jnp.asarray(u, jnp.result_type(state.s.dtype, jnp.float32)).reshape(())
+    u_exec = jnp.clip(u, params.a_min, params.a_max)
+    c, nf = params.cav, params.n - 1 - params.cav
+    h_f = state.s[c + 1 :] - state.s[c] - params.tau * (state.v[c + 1 :] - state.v[c])
+    info = SafetyInfo(
+        u_safe=u_exec - u,
+        slack=jnp.zeros((nf,), u.dtype),
+        h_cav=state.s[c] - params.tau * state.v[c],
+        h_followers=h_f,
+        margins=jnp.zeros((nf + 4,), u.dtype),
+        infeasible=jnp.bool_(False),
+        converged=jnp.bool_(True),
+        iterations=jnp.int32(0),
+    )
+    return u_exec, info
+
+
+def make_safe_action(method: str | None):
+    """``safe_action`` with its method bound, or :func:`no_safety_layer` for None: chosen once,
+    so callers never test for the missing layer again."""
+    if method is None:
+        return no_safety_layer
+    if method not in FILTER_METHODS:
+        raise ValueError(f"method must be one of {FILTER_METHODS} or None, got {method!r}")
+
+    def action(theta_cbf, u, state, f_hat, params):
+        return safe_action(theta_cbf, u, state, f_hat, params, method)
+
+    return action
+
+
+def safe_policy(
+    base, theta_cbf=None, *, estimator=None, si_state=None, method="ipm", followers=True
+):
+    """Wrap a controller so its action passes through the safety layer.
 
     Args:
       base: anything :func:`jaxplatoon.controllers.as_policy` accepts.
       theta_cbf: :class:`~jaxplatoon.cbf.CBFParams` (default: the paper's initial gains).
-      estimator: "oracle" (the true HDV accelerations, :func:`jaxplatoon.env.true_accelerations`)
-        or a callable ``(state, params) -> f_hat (n,)``.
+      estimator: a :class:`jaxplatoon.si.Estimator` (default: the oracle, the true HDV
+        accelerations) and ``si_state``, its state for this platoon.
 
     Returns a policy whose extras hold ``u_rl``, ``u_safe``, ``infeasible``, ``h_cav``.
     """
     from jaxplatoon.controllers import as_policy
-    from jaxplatoon.env import true_accelerations
 
     base_policy = as_policy(base)
-    if estimator == "oracle":
-        estimate = true_accelerations
-    elif callable(estimator):
-        estimate = estimator
+    if estimator is None:
+        from jaxplatoon.env import true_accelerations
+
+        def predict(si_state, state, params):
+            del si_state
+            return true_accelerations(state, params)
+    elif hasattr(estimator, "predict"):
+        predict = estimator.predict
     else:
-        raise ValueError(f"estimator must be 'oracle' or a callable, got {estimator!r}")
+        raise ValueError(f"estimator must be a jaxplatoon.si.Estimator, got {estimator!r}")
 
     def policy(key, obs, state, params):
         u_rl, extras = base_policy(key, obs, state, params)
         theta = theta_cbf
         if theta is None:
             theta = cbf.init_cbf_params(params.n - 1 - params.cav, params.dt)
-        k = cbf.gains(theta, params.dt)
-        u, info = safety_filter(
-            u_rl, state, estimate(state, params), k, params, method=method, followers=followers
-        )
+        f_hat = predict(si_state, state, params)
+        u, info = safe_action(theta, u_rl, state, f_hat, params, method, followers=followers)
         return u, dict(
             extras, u_rl=u_rl, u_safe=info.u_safe, infeasible=info.infeasible, h_cav=info.h_cav
         )

@@ -56,3 +56,37 @@ def random_cbf_instances(key, batch: int, n: int = 5, cav: int = 2, dtype=jnp.fl
 
     terms = jax.vmap(one)(s, v, f_hat, k.k_cav, k.k_followers, k.k_feas, u_rl)
     return terms, u_rl, kind
+
+
+def lapack_calls(lowered) -> list[str]:
+    """The LAPACK custom calls in a lowered computation, each with where it comes from.
+
+    ``lowered`` is the result of ``jax.jit(f).lower(...)``. Batched LAPACK calls inside a
+    jitted graph can deadlock XLA's CPU thread pool on small machines, so the project's
+    training and evaluation graphs must have none; the structural test (and a user's own
+    check) calls this. Each entry names the call, the function of the lowered module that
+    holds it and the JAX name stack, e.g.
+    ``"lapack_sgeqrf_ffi in @_orthogonal (vmap(init)/qr)"``.
+    """
+    import re
+
+    text = lowered.as_text(debug_info=True)
+    locs = dict(re.findall(r"^(#loc\d*) = (.*)$", text, flags=re.M))
+
+    def names(ref: str, depth: int = 0) -> list[str]:
+        body = locs.get(ref, "")
+        out = re.findall(r'loc\("([^"]*)"', body)
+        for inner in re.findall(r"#loc\d+", body):
+            if depth < 30:
+                out += names(inner, depth + 1)
+        return out
+
+    calls, func = [], "?"
+    for line in text.splitlines():
+        if f := re.search(r"func\.func (?:public |private )?@([\w.]+)", line):
+            func = f.group(1)
+        if m := re.search(r"custom_call @(lapack_\w+)", line):
+            ref = re.findall(r"loc\((#loc\d+)\)\s*$", line)
+            stack = [n for n in (names(ref[0]) if ref else []) if n and not n.endswith(".py")]
+            calls.append(f"{m.group(1)} in @{func} ({stack[0] if stack else '?'})")
+    return calls

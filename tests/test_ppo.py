@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import jaxplatoon as jp
-from jaxplatoon import cbf
+from jaxplatoon import cbf, safety
 from jaxplatoon.ppo import TrainConfig, make_train, make_trainer, policy_mean
 from jaxplatoon.ppo.run import load_run, train_run
 
@@ -50,9 +50,9 @@ def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
 
     def grads_at(st):
         obs = jp.observation(st, p)
-        return jax.jit(jax.grad(lambda prm: policy_mean(prm, obs, st.s, st.v, f_hat, p, cfg)[1]))(
-            params
-        )
+        safe_action = safety.make_safe_action(qp)
+        mean = jax.grad(lambda prm: policy_mean(prm, obs, st.s, st.v, f_hat, p, safe_action)[1])
+        return jax.jit(mean)(params)
 
     def flat(tree):
         return np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
@@ -180,9 +180,21 @@ def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path):
         ["train", "--gamma", "2"],
         ["evaluate", "--run-dir", str(tmp_path / "none")],
         ["frobnicate"],
+        ["--watchdog", "0", "evaluate"],
     ):
         r = run(*args)
         assert r.returncode == 2, (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     r = run("train", "--help")
     assert r.returncode == 0 and "--preset" in r.stdout and "run directory" in r.stdout
+
+
+def test_cli_watchdog_dumps_the_stacks_of_a_running_command(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxplatoon", "--watchdog", "2", "evaluate"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "most recent call first" in r.stderr and "File " in r.stderr

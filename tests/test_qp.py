@@ -13,10 +13,7 @@ N_INSTANCES = 12_000
 
 def _feasible(t):
     """The surrogate the safety filter solves in infeasible lanes (hard bounds relaxed)."""
-    inf = cbf.is_infeasible(t)
-    return t._replace(
-        ub_cbf=jnp.where(inf, t.a_max, t.ub_cbf), ub_feas=jnp.where(inf, t.a_max, t.ub_feas)
-    )
+    return cbf.feasible_surrogate(t)[0]
 
 
 def _solve_u(method, **opts):

@@ -22,7 +22,7 @@ def _fit_learned(x, y, cfg, steps, key=jax.random.key(0)):
         st = learned.observe(st, x, y)
 
         def body(st, k):
-            st, loss = learned.update(k, st, cfg)
+            st, loss = learned.update(k, st, cfg, 20.0, 15.0)
             return st, loss
 
         return jax.lax.scan(body, st, jax.random.split(key, steps))
@@ -55,29 +55,34 @@ def test_learned_alphas_converge_to_linear_model_coefficients():
     x, y = _linear_data(jax.random.key(1))
     cfg = learned.LearnedSIConfig(lr=3e-3, buffer=4000)
     st, losses = _fit_learned(x, y, cfg, 3000)
-    np.testing.assert_allclose(st.params["alpha"], [0.7, 1.2, 0.5], atol=0.05)
+    np.testing.assert_allclose(st.weights["alpha"], [0.7, 1.2, 0.5], atol=0.05)
     assert float(losses[-100:].mean()) < 1e-2 * float(losses[:10].mean())
 
 
 def test_online_identification_of_ovm_near_equilibrium_approaches_true_linearisation():
     cfg = jp.PlatoonConfig(head_noise_std=0.5)
     params = jp.make_params(cfg)
+    est = {
+        "rls": si.make("rls", cfg),
+        "learned": si.make("learned", cfg, learned_cfg=si.LearnedSIConfig(lr=1e-2)),
+        "nominal": si.make("nominal", cfg),
+    }
     run = jax.jit(
-        lambda k, kind, lc: evaluate.train_online(
-            k, kind, params, num_platoons=32, steps=1500, cav_noise=0.3, learned_cfg=lc
+        lambda k, e: evaluate.train_online(
+            k, e, params, num_platoons=32, steps=1500, cav_noise=0.3
         ),
-        static_argnums=(1, 2),
+        static_argnums=1,
     )
-    st_rls, _ = run(jax.random.key(0), "rls", si.LearnedSIConfig())
-    a_rls = np.asarray(si.alphas(st_rls, "rls"))
+    st_rls, _ = run(jax.random.key(0), est["rls"])
+    a_rls = np.asarray(st_rls.theta)
     np.testing.assert_allclose(a_rls, np.broadcast_to(TRUE, a_rls.shape), atol=0.05)
-    st_l, _ = run(jax.random.key(0), "learned", si.LearnedSIConfig(lr=1e-2))
-    a_l = np.asarray(si.alphas(st_l, "learned"))
+    st_l, _ = run(jax.random.key(0), est["learned"])
+    a_l = np.asarray(st_l.weights["alpha"])
     np.testing.assert_allclose(a_l, np.broadcast_to(TRUE, a_l.shape), atol=0.05)
     # both predict the held-out accelerations far better than the untrained nominal model
     mse = {
-        k: np.asarray(evaluate.prediction_mse(jax.random.key(9), s, k, params))
-        for k, s in (("rls", st_rls), ("learned", st_l), ("nominal", si.SIState(None)))
+        k: np.asarray(evaluate.prediction_mse(jax.random.key(9), est[k], s, params))
+        for k, s in (("rls", st_rls), ("learned", st_l), ("nominal", None))
     }
     assert (mse["rls"] < 0.05 * mse["nominal"]).all()
     assert (mse["learned"] < 0.05 * mse["nominal"]).all()
@@ -94,13 +99,13 @@ def test_mlp_bias_beats_the_best_linear_fit_on_nonlinear_data():
     p = jp.make_params().cf
     p1 = jax.tree.map(lambda a: a[1], p)
     y = jp.ovm(s, v, vp, p1)
-    x = learned.features(s, v, vp, 20.0, 15.0)
+    x = learned.deviations(s, v, vp, 20.0, 15.0)
     phi = np.asarray(rls.regressors(x))
     coef, *_ = np.linalg.lstsq(phi, np.asarray(y), rcond=None)
     mse_linear = float(np.mean((phi @ coef - np.asarray(y)) ** 2))
     cfg = learned.LearnedSIConfig(lr=3e-3, buffer=n)
     st, _ = _fit_learned(x, y, cfg, 4000)
-    mse_full = float(jnp.mean((learned.predict(st.params, x) - y) ** 2))
+    mse_full = float(jnp.mean((learned.predict(st.weights, x, cfg, 20.0, 15.0) - y) ** 2))
     assert mse_full < 0.5 * mse_linear, (mse_full, mse_linear)
 
 
@@ -112,26 +117,16 @@ def test_per_platoon_models_learn_each_drivers_behaviour(kind):
     B = 12
     params = jax.vmap(lambda k: jp.make_params(cfg, key=k))(jax.random.split(jax.random.key(3), B))
     lc = si.LearnedSIConfig(lr=1e-2, buffer=1000, batch=64)
+    est = si.make(kind, cfg, per_platoon=True, learned_cfg=lc)
     st, _ = jax.jit(
-        lambda k: evaluate.train_online(
-            k,
-            kind,
-            params,
-            num_platoons=B,
-            steps=1500,
-            cav_noise=0.3,
-            per_platoon=True,
-            learned_cfg=lc,
-        )
+        lambda k: evaluate.train_online(k, est, params, num_platoons=B, steps=1500, cav_noise=0.3)
     )(jax.random.key(4))
-    a = np.asarray(si.alphas(st, kind))  # (B, n_pos, 3)
+    a = np.asarray(st.theta if kind == "rls" else st.weights["alpha"])  # (B, n_pos, 3)
     assert a.shape == (B, 3, 3)
     assert a.std(axis=0).max() > 0.05
-    swapped = si.SIState(jax.tree.map(lambda x: jnp.roll(x, 1, axis=0), st.models))
+    swapped = jax.tree.map(lambda x: jnp.roll(x, 1, axis=0), st)
     mse = jax.jit(
-        lambda s: evaluate.prediction_mse(
-            jax.random.key(9), s, kind, params, num_platoons=B, per_platoon=True
-        )
+        lambda s: evaluate.prediction_mse(jax.random.key(9), est, s, params, num_platoons=B)
     )
     own, other = np.asarray(mse(st)), np.asarray(mse(swapped))
     assert (own < other).all(), (own, other)
@@ -156,7 +151,7 @@ def test_identification_never_produces_nan_on_constant_data():
     assert np.isfinite(np.asarray(st.theta)).all() and np.isfinite(np.asarray(st.P)).all()
     assert float(jnp.trace(st.P)) <= 2 * rls.RLSConfig().p_max
     st_l, losses = _fit_learned(x[:1000], y[:1000], learned.LearnedSIConfig(buffer=1000), 500)
-    assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree.leaves(st_l.params))
+    assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree.leaves(st_l.weights))
     assert np.isfinite(np.asarray(losses)).all()
 
 
@@ -175,35 +170,27 @@ def test_replay_ring_buffer_wraps_and_skips_masked_rows():
 
 def test_estimators_plug_into_the_safety_filter():
     params = jp.scenario_params(jp.make_params(), jp.surge_behind(vehicle=3))
-    st = si.init(jax.random.key(0), "learned", 5, 2)
-    for kind, state in (("nominal", si.SIState(None)), ("learned", st), ("oracle", None)):
-
-        def est(s, p, kind=kind, state=state):
-            return si.estimate(state, kind, s, p)
-
-        pol = jp.safe_policy("car_following", estimator=est, method="exact")
+    for kind in si.ESTIMATORS:
+        est = si.make(kind)
+        state = est.init(jax.random.key(0))
+        pol = jp.safe_policy("car_following", estimator=est, si_state=state, method="exact")
         _, m = jp.simulate(pol, params, jax.random.key(0), steps=100)
         assert np.isfinite(np.asarray(m["min_h_cav"])).all()
     eq = jp.equilibrium(params)
     # the nominal model at equilibrium predicts zero acceleration
-    np.testing.assert_allclose(si.estimate(si.SIState(None), "nominal", eq, params), 0.0)
+    np.testing.assert_allclose(si.make("nominal").predict(None, eq, params), 0.0)
     with pytest.raises(ValueError, match="estimator"):
-        si.init(jax.random.key(0), "kalman", 5, 2)
+        si.make("kalman")
 
 
 def test_per_platoon_learned_memory_at_4096_platoons_is_bounded():
-    shapes = jax.eval_shape(
-        lambda k: si.init(
-            k,
-            "learned",
-            5,
-            2,
-            num_platoons=4096,
-            per_platoon=True,
-            learned_cfg=si.LearnedSIConfig(buffer=10_000),
-        ),
-        jax.random.key(0),
+    est = si.make(
+        "learned",
+        jp.PlatoonConfig(),
+        per_platoon=True,
+        learned_cfg=si.LearnedSIConfig(buffer=10_000),
     )
+    shapes = jax.eval_shape(lambda k: est.init(k, 4096), jax.random.key(0))
     nbytes = sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shapes))
     print(f"per-platoon learned SI at 4096 platoons: {nbytes / 2**30:.2f} GiB")
     assert nbytes < 4 * 2**30

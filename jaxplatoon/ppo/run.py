@@ -33,7 +33,7 @@ from jaxplatoon.config import (
     RewardConfig,
 )
 from jaxplatoon.io import atomic_write_text
-from jaxplatoon.ppo.train import TrainConfig, execute, make_trainer, policy_mean
+from jaxplatoon.ppo.train import TrainConfig, components, make_trainer, policy_mean
 
 
 def config_to_dict(config: TrainConfig) -> dict:
@@ -201,17 +201,17 @@ def trained_policy(runner, config: TrainConfig):
     """The trained controller for :func:`jaxplatoon.simulate`: the mean action through the
     safety layer (for the safe controllers) with the final identification state."""
     params = jax.lax.stop_gradient(runner.params)
-    kind = config.estimator_kind
-    models = runner.si_state.models
-    if config.platoon.heterogeneous and models is not None:
-        models = jax.tree.map(lambda x: x[0], models)  # platoon 0's drivers' models
+    safe_action, estimator = components(config)
+    si_state = runner.si_state
+    if estimator.platoon_axis is not None and si_state is not None:
+        si_state = jax.tree.map(lambda x: x[0], si_state)  # platoon 0's drivers' models
 
     def policy(key, obs, state, env_params):
         del key
-        f_hat = si.estimate(si.SIState(models), kind, state, env_params)
-        mu, mu_s = policy_mean(params, obs, state.s, state.v, f_hat, env_params, config)
-        u, infeasible, _, h_c = execute(params, mu_s, state, f_hat, env_params, config)
-        return u, {"infeasible": infeasible, "u_safe": u - mu, "h_cav": h_c}
+        f_hat = estimator.predict(si_state, state, env_params)
+        mu, mu_s = policy_mean(params, obs, state.s, state.v, f_hat, env_params, safe_action)
+        u, info = safe_action(params["cbf"], mu_s, state, f_hat, env_params)
+        return u, {"infeasible": info.infeasible, "u_safe": u - mu, "h_cav": info.h_cav}
 
     return policy
 

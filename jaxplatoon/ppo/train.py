@@ -28,10 +28,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxplatoon import cbf, env, si
+from jaxplatoon import cbf, env, safety, si
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.ppo.networks import Actor, Critic
-from jaxplatoon.safety import safety_filter
 
 LEARNING_CONTROLLERS = ("ppo", "safe_rl", "safe_rl_si")
 CONTROLLERS = ("car_following", *LEARNING_CONTROLLERS)
@@ -164,7 +163,7 @@ class RunnerState(NamedTuple):
     env_params: env.EnvParams  # leading platoon axis with heterogeneous drivers
     env_state: env.EnvState
     obs: jax.Array
-    si_state: si.SIState
+    si_state: object  # the estimator's state (None for oracle and nominal)
     key: jax.Array
     ep_return: jax.Array  # (num_envs,) running unscaled return
     update: jax.Array  # int32 updates done
@@ -180,31 +179,26 @@ def _env_params(config: TrainConfig, key):
     return env.make_params(pc)
 
 
-def policy_mean(params, obs, s, v, f_hat, env_params, config: TrainConfig):
-    """(mu, mu_s): the actor's mean and its safe projection (differentiable)."""
+def policy_mean(params, obs, s, v, f_hat, env_params, safe_action):
+    """(mu, mu_s): the actor's mean and its safe projection (differentiable).
+
+    ``safe_action`` is :func:`jaxplatoon.safety.make_safe_action`'s choice: the safety
+    layer with its QP method, or the identity filter for PPO without one.
+    """
     mu = Actor().apply(params["actor"], obs, env_params.a_min, env_params.a_max)
-    if config.controller == "ppo":
-        return mu, mu
     st = env.EnvState(s=s, v=v, t=jnp.int32(0))
-    k = cbf.gains(params["cbf"], env_params.dt)
-    mu_s, _ = safety_filter(mu, st, f_hat, k, env_params, method=config.qp_method)
+    mu_s, _ = safe_action(params["cbf"], mu, st, f_hat, env_params)
     return mu, mu_s
 
 
-def execute(params, a, state, f_hat, env_params, config: TrainConfig):
-    """The executed CAV action and the filter's diagnostics (no gradient)."""
-    params = jax.lax.stop_gradient(params)
-    if config.controller == "ppo":
-        u = jnp.clip(a, env_params.a_min, env_params.a_max)
-        return (
-            u,
-            jnp.bool_(False),
-            u - a,
-            state.s[env_params.cav] - env_params.tau * state.v[env_params.cav],
-        )
-    k = cbf.gains(params["cbf"], env_params.dt)
-    u, info = safety_filter(a, state, f_hat, k, env_params, method=config.qp_method)
-    return u, info.infeasible, info.u_safe, info.h_cav
+def components(config: TrainConfig):
+    """The choices a config makes, made once: ``(safe_action, estimator)``."""
+    method = None if config.controller == "ppo" else config.qp_method
+    pc = config.platoon
+    estimator = si.make(
+        config.estimator_kind, pc, per_platoon=pc.heterogeneous, learned_cfg=config.learned_si
+    )
+    return safety.make_safe_action(method), estimator
 
 
 def make_train(config: TrainConfig):
@@ -228,9 +222,10 @@ def make_trainer(config: TrainConfig):
     """
     pc = config.platoon
     B, T = config.num_envs, config.num_steps
-    kind = config.estimator_kind
+    safe_action, estimator = components(config)
     per_platoon = pc.heterogeneous
     p_axis = 0 if per_platoon else None
+    m_axis = estimator.platoon_axis
     n_followers = pc.n - 1 - pc.cav
     obs_dim = 2 * pc.n - 1
     num_updates = config.num_updates
@@ -258,15 +253,7 @@ def make_trainer(config: TrainConfig):
         obs, env_state = jax.vmap(env.reset, in_axes=(0, p_axis))(
             jax.random.split(k_reset, B), env_params
         )
-        si_state = si.init(
-            k_si,
-            kind,
-            pc.n,
-            pc.cav,
-            num_platoons=B,
-            per_platoon=per_platoon,
-            learned_cfg=config.learned_si,
-        )
+        si_state = estimator.init(k_si, B)
         return RunnerState(
             params=params,
             opt_state=tx.init(params),
@@ -284,24 +271,25 @@ def make_trainer(config: TrainConfig):
         k_act, k_env, k_si = jax.random.split(key, 3)
         sigma = jnp.exp(params["log_std"])
 
+        frozen = jax.lax.stop_gradient(params)
+
         def act(k, obs, state, ep, models):
-            f_hat = si.estimate(si.SIState(models), kind, state, ep)
-            _, mu_s = policy_mean(params, obs, state.s, state.v, f_hat, ep, config)
-            mu_s = jax.lax.stop_gradient(mu_s)
+            f_hat = estimator.predict(models, state, ep)
+            _, mu_s = policy_mean(frozen, obs, state.s, state.v, f_hat, ep, safe_action)
             a = mu_s + sigma * jax.random.normal(k, ())
             logp = distrax.Normal(mu_s, sigma).log_prob(a)
-            u, infeasible, u_safe, h_c = execute(params, a, state, f_hat, ep, config)
+            u, info = safe_action(frozen["cbf"], a, state, f_hat, ep)  # executed: a second pass
             value = Critic().apply(params["critic"], obs)
-            return f_hat, a, logp, u, infeasible, u_safe, h_c, value
+            return f_hat, a, logp, u, info.infeasible, u - a, info.h_cav, value
 
         f_hat, a, logp, u, infeasible, u_safe, h_c, value = jax.vmap(
-            act, in_axes=(0, 0, 0, p_axis, p_axis)
+            act, in_axes=(0, 0, 0, p_axis, m_axis)
         )(
             jax.random.split(k_act, B),
             runner.obs,
             runner.env_state,
             env_params,
-            runner.si_state.models,
+            runner.si_state,
         )
         obs, nxt, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, p_axis))(
             jax.random.split(k_env, B), runner.env_state, u, env_params
@@ -313,17 +301,7 @@ def make_trainer(config: TrainConfig):
             lambda s, v, acc, ep: si.transitions(s, v, v + ep.dt * acc, ep),
             in_axes=(0, 0, 0, p_axis),
         )(st0.s, st0.v, info["accel"], env_params)
-        si_state, _ = si.observe_platoons(
-            k_si,
-            runner.si_state,
-            kind,
-            x,
-            y,
-            ~term,
-            per_platoon=per_platoon,
-            params=env_params,
-            learned_cfg=config.learned_si,
-        )
+        si_state, _ = estimator.observe(k_si, runner.si_state, x, y, ~term)
         ep_return = runner.ep_return + reward
         done = term | trunc
         tr = Transition(
@@ -364,7 +342,7 @@ def make_trainer(config: TrainConfig):
 
     def loss_fn(params, mb: Transition, adv, targets, env_params_mb):
         def one(obs, s, v, f_hat, ep):
-            return policy_mean(params, obs, s, v, f_hat, ep, config)[1]
+            return policy_mean(params, obs, s, v, f_hat, ep, safe_action)[1]
 
         mu_s = jax.vmap(one, in_axes=(0, 0, 0, 0, p_axis))(
             mb.obs, mb.s, mb.v, mb.f_hat, env_params_mb

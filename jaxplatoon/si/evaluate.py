@@ -6,8 +6,8 @@ the estimator, all in one ``lax.scan``. :func:`prediction_mse` rolls out held-ou
 episodes and returns the acceleration-prediction MSE per HDV position, the quantity the
 paper reports for vehicle 4 (0.0019 learned, 0.0024 RLS).
 
-With ``per_platoon=True`` the params carry a leading platoon axis (heterogeneous drivers)
-and one model per platoon and position is trained on that platoon's data alone.
+With a per-platoon estimator the params carry a leading platoon axis (heterogeneous
+drivers) and one model per platoon and position is trained on that platoon's data alone.
 """
 
 from __future__ import annotations
@@ -28,32 +28,23 @@ def _actions(key, states, params, p_axis, cav_noise):
 
 def train_online(
     key,
-    kind: str,
+    estimator: si.Estimator,
     params: env.EnvParams,
     *,
     num_platoons: int = 64,
     steps: int = 2000,
     cav_noise: float = 0.5,
-    per_platoon: bool = False,
-    learned_cfg=si.LearnedSIConfig(),
-    rls_cfg=si.RLSConfig(),
 ):
-    """Online identification; returns ``(si_state, loss_history (steps, n_pos))``."""
+    """Online identification; returns ``(si_state, loss_history (steps, n_pos))``.
+
+    With per-platoon models (``estimator.platoon_axis == 0``) ``params`` carries a leading
+    platoon axis of size ``num_platoons`` (heterogeneous drivers).
+    """
     B = num_platoons
-    p_axis = 0 if per_platoon else None
+    p_axis = estimator.platoon_axis
     k_init, k_reset, k_run = jax.random.split(key, 3)
-    si_state = si.init(
-        k_init,
-        kind,
-        params.n,
-        params.cav,
-        num_platoons=B,
-        per_platoon=per_platoon,
-        learned_cfg=learned_cfg,
-        rls_cfg=rls_cfg,
-    )
+    si_state = estimator.init(k_init, B)
     _, states = jax.vmap(env.reset, in_axes=(0, p_axis))(jax.random.split(k_reset, B), params)
-    opts = dict(learned_cfg=learned_cfg, rls_cfg=rls_cfg)
 
     def body(carry, k):
         states, si_state = carry
@@ -66,9 +57,7 @@ def train_online(
         )(states, info["accel"], params)
         # x (B, n_pos, 3), y (B, n_pos); a terminal step's acceleration is still observed,
         # but a collision corrupts it, so those rows are dropped
-        si_state, loss = si.observe_platoons(
-            k_si, si_state, kind, x, y, ~term, per_platoon=per_platoon, params=params, **opts
-        )
+        si_state, loss = estimator.observe(k_si, si_state, x, y, ~term)
         return (nxt, si_state), loss
 
     (_, si_state), losses = jax.lax.scan(body, (states, si_state), jax.random.split(k_run, steps))
@@ -77,18 +66,17 @@ def train_online(
 
 def prediction_mse(
     key,
+    estimator: si.Estimator,
     si_state,
-    kind: str,
     params,
     *,
     num_platoons: int = 64,
     steps: int = 200,
     cav_noise: float = 0.5,
-    per_platoon: bool = False,
 ):
     """Acceleration-prediction MSE per position on held-out 200-step rollouts, (n_pos,)."""
     B = num_platoons
-    p_axis = 0 if per_platoon else None
+    p_axis = estimator.platoon_axis
     k_reset, k_run = jax.random.split(key)
     _, states = jax.vmap(env.reset, in_axes=(0, p_axis))(jax.random.split(k_reset, B), params)
     pos = jnp.array(si.positions(params.n, params.cav))
@@ -96,9 +84,7 @@ def prediction_mse(
     def body(states, k):
         k_pol, k_env = jax.random.split(k)
         u = _actions(k_pol, states, params, p_axis, cav_noise)
-        f_hat = jax.vmap(
-            lambda st, p, m: si.estimate(si.SIState(m), kind, st, p), in_axes=(0, p_axis, p_axis)
-        )(states, params, si_state.models)
+        f_hat = jax.vmap(estimator.predict, in_axes=(p_axis, 0, p_axis))(si_state, states, params)
         _, nxt, _, _, _, info = jax.vmap(env.step_env, in_axes=(0, 0, 0, p_axis))(
             jax.random.split(k_env, B), states, u, params
         )
@@ -125,38 +111,32 @@ def mse_table(key, *, steps: int = 5000, num_platoons: int = 64, eval_platoons: 
     from jaxplatoon.env import make_params
 
     populations = {
-        "identical OVM": (make_params(PlatoonConfig()), False),
+        "identical OVM": (PlatoonConfig(), make_params(PlatoonConfig()), False),
         "heterogeneous OVM": (
+            PlatoonConfig(heterogeneous=True),
             jax.vmap(lambda k: make_params(PlatoonConfig(heterogeneous=True), key=k))(
                 jax.random.split(jax.random.key(123), num_platoons)
             ),
             True,
         ),
-        "IDM": (make_params(PlatoonConfig(model="idm")), False),
+        "IDM": (PlatoonConfig(model="idm"), make_params(PlatoonConfig(model="idm")), False),
     }
     rows = []
-    for name, (params, per_platoon) in populations.items():
+    for name, (pc, params, per_platoon) in populations.items():
         n_eval = num_platoons if per_platoon else eval_platoons
         for kind in ("learned", "rls"):
             k_train, k_eval = jax.random.split(jax.random.fold_in(key, len(rows)))
             lc = si.LearnedSIConfig(buffer=2000, batch=64) if per_platoon else si.LearnedSIConfig()
+            est = si.make(kind, pc, per_platoon=per_platoon, learned_cfg=lc)
             state, _ = jax.jit(
-                lambda k, p, kind=kind, pp=per_platoon, lc=lc: train_online(
-                    k,
-                    kind,
-                    p,
-                    num_platoons=num_platoons,
-                    steps=steps,
-                    per_platoon=pp,
-                    learned_cfg=lc,
+                lambda k, p, est=est: train_online(
+                    k, est, p, num_platoons=num_platoons, steps=steps
                 )
             )(k_train, params)
             mse = jax.jit(
-                lambda k, s, p, kind=kind, pp=per_platoon, ne=n_eval: prediction_mse(
-                    k, s, kind, p, num_platoons=ne, per_platoon=pp
-                )
+                lambda k, s, p, est=est, ne=n_eval: prediction_mse(k, est, s, p, num_platoons=ne)
             )(k_eval, state, params)
-            pos = si.positions(params.n, params.cav)
+            pos = si.positions(pc.n, pc.cav)
             row = {"drivers": name, "estimator": kind}
             row.update({f"mse_vehicle_{j}": float(m) for j, m in zip(pos, mse, strict=True)})
             row["paper_vehicle_4"] = PAPER_MSE_VEHICLE_4[kind] if name == "identical OVM" else ""

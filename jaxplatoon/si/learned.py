@@ -21,6 +21,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from jaxplatoon.si.base import (
+    Estimator,
+    features,
+    platoon_observe,
+    positions,
+    scatter,
+    stacked_init,
+)
+from jaxplatoon.si.nominal import physics
 from jaxplatoon.si.replay import Replay, replay_add, replay_init, replay_sample
 
 
@@ -64,35 +73,28 @@ class BiasMLP(nn.Module):
 
 
 class LearnedSIState(NamedTuple):
-    """Parameters, optimiser state and replay memory of one model."""
+    """Weights, optimiser state and replay memory of one model."""
 
-    params: dict  # {"alpha": (3,), "mlp": flax params}
+    weights: dict  # {"alpha": (3,), "mlp": flax variables of zeta}
     opt_state: optax.OptState
     replay: Replay
     steps: jax.Array  # int32 observation steps so far
 
 
-def features(s, v, v_prev, s_star, v_star):
+def deviations(s, v, v_prev, s_star, v_star):
     """Deviations ``(s - s*, v - v*, v_prev - v*)`` stacked on the last axis."""
     return jnp.stack([s - s_star, v - v_star, v_prev - v_star], axis=-1)
 
 
-def predict(params, x, s_star=20.0, v_star=15.0):
-    """F_hat for deviation features x (..., 3): the physics part plus the MLP bias."""
-    return physics(params["alpha"], x) + bias(params, x, s_star, v_star)
-
-
-def physics(alpha, x):
-    """``alpha1 ds - alpha2 dv + alpha3 dv_prev`` (m/s^2)."""
-    return alpha[0] * x[..., 0] - alpha[1] * x[..., 1] + alpha[2] * x[..., 2]
-
-
-def bias(params, x, s_star=20.0, v_star=15.0):
+def bias(weights, x, cfg: LearnedSIConfig, s_star, v_star):
     """zeta_psi on inputs scaled to order one (m/s^2)."""
     scale = jnp.array([s_star, v_star, v_star], x.dtype)
-    layers = [params["mlp"]["params"][f"Dense_{i}"] for i in range(len(params["mlp"]["params"]))]
-    hidden = tuple(int(layer["kernel"].shape[-1]) for layer in layers[:-1])
-    return BiasMLP(hidden).apply(params["mlp"], x / scale)
+    return BiasMLP(tuple(cfg.hidden)).apply(weights["mlp"], x / scale)
+
+
+def predict(weights, x, cfg: LearnedSIConfig, s_star, v_star):
+    """F_hat for deviation features x (..., 3): the physics part plus the MLP bias."""
+    return physics(weights["alpha"], x) + bias(weights, x, cfg, s_star, v_star)
 
 
 def _optimizer(cfg: LearnedSIConfig):
@@ -102,20 +104,20 @@ def _optimizer(cfg: LearnedSIConfig):
 def init(key, cfg: LearnedSIConfig = LearnedSIConfig()) -> LearnedSIState:
     """A fresh model: alphas at ``alpha_init``, a small random MLP, an empty buffer."""
     mlp = BiasMLP(tuple(cfg.hidden)).init(key, jnp.zeros((1, 3)))
-    params = {"alpha": jnp.full((3,), cfg.alpha_init, jnp.float32), "mlp": mlp}
+    weights = {"alpha": jnp.full((3,), cfg.alpha_init, jnp.float32), "mlp": mlp}
     return LearnedSIState(
-        params=params,
-        opt_state=_optimizer(cfg).init(params),
+        weights=weights,
+        opt_state=_optimizer(cfg).init(weights),
         replay=replay_init(cfg.buffer, 4),
         steps=jnp.int32(0),
     )
 
 
-def loss(params, x, y, bias_l2, s_star=20.0, v_star=15.0):
+def loss(weights, x, y, cfg: LearnedSIConfig, s_star, v_star):
     """MSE of the predicted acceleration plus ``bias_l2`` times the mean squared bias."""
-    b = bias(params, x, s_star, v_star)
-    pred = physics(params["alpha"], x) + b
-    return jnp.mean((pred - y) ** 2) + bias_l2 * jnp.mean(b**2)
+    b = bias(weights, x, cfg, s_star, v_star)
+    pred = physics(weights["alpha"], x) + b
+    return jnp.mean((pred - y) ** 2) + cfg.bias_l2 * jnp.mean(b**2)
 
 
 def observe(state: LearnedSIState, x, y, mask=None) -> LearnedSIState:
@@ -124,14 +126,14 @@ def observe(state: LearnedSIState, x, y, mask=None) -> LearnedSIState:
     return state._replace(replay=replay_add(state.replay, rows, mask), steps=state.steps + 1)
 
 
-def update(key, state: LearnedSIState, cfg: LearnedSIConfig, s_star=20.0, v_star=15.0):
+def update(key, state: LearnedSIState, cfg: LearnedSIConfig, s_star, v_star):
     """One Adam step on a minibatch from the buffer, every ``update_every`` steps, once the
     buffer holds at least one batch. Returns ``(state, loss)``."""
     batch = replay_sample(key, state.replay, cfg.batch)
     x, y = batch[:, :3], batch[:, 3]
-    value, grads = jax.value_and_grad(loss)(state.params, x, y, cfg.bias_l2, s_star, v_star)
-    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
+    value, grads = jax.value_and_grad(loss)(state.weights, x, y, cfg, s_star, v_star)
+    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.weights)
+    weights = optax.apply_updates(state.weights, updates)
     ready = (state.replay.count >= cfg.batch) & (state.steps % cfg.update_every == 0)
     ready = ready & jnp.isfinite(value)
 
@@ -139,6 +141,36 @@ def update(key, state: LearnedSIState, cfg: LearnedSIConfig, s_star=20.0, v_star
         return jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
 
     new_state = state._replace(
-        params=pick(params, state.params), opt_state=pick(opt_state, state.opt_state)
+        weights=pick(weights, state.weights), opt_state=pick(opt_state, state.opt_state)
     )
     return new_state, value
+
+
+def make(
+    n: int,
+    cav: int,
+    s_star: float,
+    v_star: float,
+    cfg: LearnedSIConfig = LearnedSIConfig(),
+    per_platoon: bool = False,
+) -> Estimator:
+    """The learned :class:`~jaxplatoon.si.base.Estimator`: one physics-plus-MLP model per HDV
+    position the safety layer reads (and per platoon with ``per_platoon``), each trained by
+    one Adam step per observed environment step."""
+    n_pos = len(positions(n, cav))
+
+    def update_one(key, model, x, y, mask):
+        return update(key, observe(model, x, y, mask), cfg, s_star, v_star)
+
+    def predict_f_hat(state, env_state, params):
+        del params
+        x = features(env_state.s, env_state.v, n, cav, s_star, v_star)
+        pred = jax.vmap(lambda m, xi: predict(m.weights, xi, cfg, s_star, v_star))(state, x)
+        return scatter(pred, n, cav)
+
+    return Estimator(
+        init=stacked_init(lambda key: init(key, cfg), n_pos, per_platoon),
+        observe=platoon_observe(update_one, per_platoon),
+        predict=predict_f_hat,
+        platoon_axis=0 if per_platoon else None,
+    )

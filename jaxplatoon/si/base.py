@@ -1,0 +1,103 @@
+"""What every estimator shares: the :class:`Estimator` interface, the HDV positions the
+safety layer reads, their features, and the step that feeds shared or per-platoon models.
+
+An estimator is chosen once, like an optax transform: :func:`jaxplatoon.si.make` returns
+an :class:`Estimator` of pure functions with its configuration and s*, v* bound in, and
+callers never name the kind again.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Estimator(NamedTuple):
+    """An HDV acceleration model ``F_hat`` for the safety layer, as pure functions.
+
+    - ``init(key, num_platoons) -> state``: a fresh identification state (a pytree; None
+      for the models that learn nothing);
+    - ``observe(key, state, x, y, mask) -> (state, loss (n_pos,))``: absorb one step of B
+      platoons' transitions, x (B, n_pos, 3) deviation features, y (B, n_pos) observed
+      accelerations, mask (B,) rows to use;
+    - ``predict(state, env_state, params) -> f_hat (n,)``: one platoon's estimate, entries
+      at :func:`positions` filled in, the others 0. With per-platoon models pass that
+      platoon's slice of the state (``jax.vmap`` with ``in_axes=platoon_axis``);
+    - ``platoon_axis``: 0 when the state carries a leading platoon axis, else None.
+    """
+
+    init: Callable[..., Any]
+    observe: Callable[..., tuple[Any, jax.Array]]
+    predict: Callable[..., jax.Array]
+    platoon_axis: int | None
+
+
+def positions(n: int, cav: int) -> tuple[int, ...]:
+    """Indices of the HDVs whose model the safety layer reads: the preceding HDV (feasibility
+    constraint, when it is not the head) and every follower (their CBFs)."""
+    return tuple(j for j in (cav - 1, *range(cav + 1, n)) if j >= 1)
+
+
+def features(s, v, n: int, cav: int, s_star, v_star) -> jax.Array:
+    """Deviation features ``(s_j - s*, v_j - v*, v_{j-1} - v*)`` per position, (n_pos, 3)."""
+    pos = jnp.array(positions(n, cav))
+    return jnp.stack([s[pos] - s_star, v[pos] - v_star, v[pos - 1] - v_star], axis=-1)
+
+
+def transitions(s, v, v_next, params):
+    """Per position: deviation features (n_pos, 3) and observed accelerations (n_pos,)."""
+    pos = jnp.array(positions(params.n, params.cav))
+    x = features(s, v, params.n, params.cav, params.s_star, params.v_star)
+    return x, (v_next[pos] - v[pos]) / params.dt
+
+
+def scatter(pred: jax.Array, n: int, cav: int) -> jax.Array:
+    """``F_hat`` (n,) from per-position predictions (n_pos,)."""
+    return jnp.zeros((n,), pred.dtype).at[jnp.array(positions(n, cav))].set(pred)
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def stacked_init(init_one: Callable, n_pos: int, per_platoon: bool) -> Callable:
+    """``init(key, num_platoons)``: one model per position from ``init_one(key)``, stacked,
+    and with ``per_platoon`` one such stack per platoon (leading platoon axis)."""
+
+    def positions_init(key):
+        return _stack([init_one(k) for k in jax.random.split(key, n_pos)])
+
+    def init(key, num_platoons: int = 1):
+        if per_platoon:
+            return jax.vmap(positions_init)(jax.random.split(key, num_platoons))
+        return positions_init(key)
+
+    return init
+
+
+def platoon_observe(update_one: Callable, per_platoon: bool) -> Callable:
+    """``observe(key, state, x, y, mask)`` from ``update_one(key, model, x (k, 3), y (k,),
+    mask (k,)) -> (model, loss)`` for one position's model and k transitions.
+
+    Shared models see all B platoons' transitions of a step at once; per-platoon models
+    each see their own one. The loss is averaged over platoons, (n_pos,).
+    """
+
+    def over_positions(key, models, x, y, mask):  # x (n_pos, k, 3), y (n_pos, k), mask (k,)
+        keys = jax.random.split(key, x.shape[0])
+        return jax.vmap(update_one, in_axes=(0, 0, 0, 0, None))(keys, models, x, y, mask)
+
+    def observe(key, state, x, y, mask):
+        if not per_platoon:
+            return over_positions(key, state, jnp.swapaxes(x, 0, 1), jnp.swapaxes(y, 0, 1), mask)
+
+        def one(k, models, xi, yi, mi):
+            return over_positions(k, models, xi[:, None], yi[:, None], mi[None])
+
+        models, loss = jax.vmap(one)(jax.random.split(key, x.shape[0]), state, x, y, mask)
+        return models, jnp.mean(loss, axis=0)
+
+    return observe
