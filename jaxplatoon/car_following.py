@@ -7,11 +7,15 @@ one value per vehicle (heterogeneous drivers) and a batch of platoons may be vma
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxplatoon.config import HeterogeneityConfig, IDMConfig, OVMConfig
+if TYPE_CHECKING:
+    from jaxplatoon.config import HeterogeneityConfig, IDMConfig, OVMConfig, PlatoonConfig
 
 
 @struct.dataclass
@@ -82,18 +86,6 @@ def idm(s: jax.Array, v: jax.Array, v_prev: jax.Array, p: IDMParams) -> jax.Arra
     )
 
 
-MODELS = {"ovm": ovm, "idm": idm}
-
-
-def car_following(model: str, s, v, v_prev, params) -> jax.Array:
-    """Dispatch to the car-following model named ``model`` ("ovm" or "idm")."""
-    try:
-        fn = MODELS[model]
-    except KeyError:
-        raise ValueError(f"model must be one of {tuple(MODELS)}, got {model!r}") from None
-    return fn(s, v, v_prev, params)
-
-
 def sample_ovm_params(
     key: jax.Array, n: int, base: OVMConfig, ranges: HeterogeneityConfig
 ) -> OVMParams:
@@ -113,3 +105,50 @@ def sample_ovm_params(
         s_go=uniform(k_s, ranges.s_go),
         v_max=jnp.full((n,), base.v_max, jnp.float32),
     )
+
+
+class CarFollowingModel(NamedTuple):
+    """A human driver model behind one interface: register it once in :data:`MODELS`.
+
+    - ``accel(s, v, v_prev, cf_params) -> a``: the unsaturated acceleration, broadcasting;
+    - ``params(platoon_config, n) -> cf_params``: identical drivers from the config;
+    - ``sample(key, platoon_config, n) -> cf_params``: per-vehicle heterogeneous drivers,
+      or None when the model has no heterogeneity ranges (then
+      ``PlatoonConfig(heterogeneous=True)`` is rejected for it).
+    """
+
+    accel: Callable
+    params: Callable
+    sample: Callable | None
+
+
+MODELS: dict[str, CarFollowingModel] = {
+    "ovm": CarFollowingModel(
+        accel=ovm,
+        params=lambda config, n: ovm_params(config.ovm, n),
+        sample=lambda key, config, n: sample_ovm_params(key, n, config.ovm, config.heterogeneity),
+    ),
+    "idm": CarFollowingModel(
+        accel=idm, params=lambda config, n: idm_params(config.idm, n), sample=None
+    ),
+}
+
+
+def car_following(model: str, s, v, v_prev, params) -> jax.Array:
+    """The acceleration of the car-following model named ``model`` (a key of :data:`MODELS`)."""
+    try:
+        fn = MODELS[model].accel
+    except KeyError:
+        raise ValueError(f"model must be one of {tuple(MODELS)}, got {model!r}") from None
+    return fn(s, v, v_prev, params)
+
+
+def driver_params(config: PlatoonConfig, key=None):
+    """The car-following parameters of one platoon's drivers, fields of shape (n,): from the
+    config, or with ``config.heterogeneous`` drawn per vehicle with ``key``."""
+    spec = MODELS[config.model]
+    if not config.heterogeneous:
+        return spec.params(config, config.n)
+    if key is None:
+        raise ValueError("heterogeneous drivers need a key to sample their parameters")
+    return spec.sample(key, config, config.n)

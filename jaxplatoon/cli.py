@@ -9,6 +9,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from jaxplatoon.controllers import BUILTIN, LEARNING_CONTROLLERS
+from jaxplatoon.safety import FILTER_METHODS
+from jaxplatoon.si import ESTIMATORS
+
 PRESET_NAMES = ("fast", "paper")
 
 _OVERRIDES = {
@@ -58,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--controller",
-        choices=["ppo", "safe_rl", "safe_rl_si"],
+        choices=LEARNING_CONTROLLERS,
         default="safe_rl_si",
         help="what to train (default: safe_rl_si, the paper's method)",
     )
@@ -72,12 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, help="Adam learning rate (linearly decayed)")
     t.add_argument(
         "--qp",
-        choices=["ipm", "exact", "qpax"],
+        choices=FILTER_METHODS,
         help="QP solver of the safety layer (qpax: comparison only, it calls LAPACK)",
     )
     t.add_argument(
         "--estimator",
-        choices=["oracle", "nominal", "rls", "learned"],
+        choices=ESTIMATORS,
         help="HDV model in the CBFs (default: nominal for safe_rl, learned for safe_rl_si)",
     )
     t.add_argument(
@@ -108,6 +112,18 @@ def _error(message: str) -> int:
     return 2
 
 
+def _print_progress(update: int, row: dict) -> None:
+    ret = "        -" if row["mean_return"] is None else f"{row['mean_return']:9.1f}"
+    print(
+        f"update {update:4d}/{row['num_updates']}  steps {row['env_steps']:8d}  "
+        f"episodes {row['episodes']:5d}  return {ret}  "
+        f"collisions {row['collisions']:3d}  infeasible {row['infeasible']:3d}  "
+        f"{row['steps_per_s_chunk']:8.0f} steps/s (chunk)  "
+        f"{row['steps_per_s_run']:8.0f} steps/s (run)",
+        flush=True,
+    )
+
+
 def _train(args) -> int:
     from jaxplatoon.ppo import PRESETS
     from jaxplatoon.ppo.run import train_run
@@ -135,7 +151,13 @@ def _train(args) -> int:
     )
     print("compiling (the first chunk includes jit compilation) ...", flush=True)
     try:
-        train_run(cfg, run_dir, seed=args.seed, progress=lambda s: print(s, flush=True))
+        train_run(
+            cfg,
+            run_dir,
+            seed=args.seed,
+            progress=_print_progress,
+            report=lambda s: print(s, flush=True),
+        )
     except ValueError as err:
         return _error(str(err))
     print(f"done: {run_dir}")
@@ -145,32 +167,33 @@ def _train(args) -> int:
 def _evaluate(args) -> int:
     import jax
 
-    from jaxplatoon.ppo import run
+    from jaxplatoon.config import PlatoonConfig
+    from jaxplatoon.evaluation import eval_markdown, evaluate_controllers
 
     if args.run_dir is None:
-        from jaxplatoon.config import PlatoonConfig
-        from jaxplatoon.controllers import BUILTIN
-
         if args.controller not in BUILTIN:
             return _error(
                 f"unknown controller {args.controller!r}; built-in: {sorted(BUILTIN)} "
                 "(or give --run-dir)"
             )
-        ev = run.evaluate_controllers(
+        ev = evaluate_controllers(
             {args.controller: args.controller}, PlatoonConfig(), jax.random.key(1234)
         )
-        print(run.eval_markdown(ev))
+        print(eval_markdown(ev))
         return 0
+    from jaxplatoon.ppo.checkpoint import load_run
+    from jaxplatoon.ppo.train import trained_policy
+
     try:
-        cfg, runner = run.load_run(args.run_dir)
+        cfg, runner = load_run(args.run_dir, report=lambda s: print(s, file=sys.stderr))
     except ValueError as err:
         return _error(str(err))
-    ev = run.evaluate_controllers(
-        {cfg.controller: run.trained_policy(runner, cfg), "car_following": "car_following"},
+    ev = evaluate_controllers(
+        {cfg.controller: trained_policy(runner, cfg), "car_following": "car_following"},
         cfg.platoon,
         jax.random.key(1234),
     )
-    print(run.eval_markdown(ev))
+    print(eval_markdown(ev))
     return 0
 
 
@@ -179,7 +202,7 @@ def _si_eval(args) -> int:
 
     import jax
 
-    from jaxplatoon.io import atomic_write_text
+    from jaxplatoon.io import atomic_write_text, markdown_table
     from jaxplatoon.si.evaluate import mse_table
 
     if args.steps < 1 or args.platoons < 1:
@@ -203,12 +226,8 @@ def _si_eval(args) -> int:
         f"Command: `python -m jaxplatoon si-eval --steps {args.steps} --platoons "
         f"{args.platoons}`.",
         "",
-        "| " + " | ".join(cols) + " |",
-        "|" + "---|" * len(cols),
+        markdown_table(cols, rows, lambda x: f"{x:.2e}" if isinstance(x, float) else str(x)),
     ]
-    for r in rows:
-        cells = [f"{r[c]:.2e}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols]
-        lines.append("| " + " | ".join(cells) + " |")
     out = Path(args.out)
     atomic_write_text(out / "si_mse.json", json.dumps(rows, indent=2))
     atomic_write_text(out / "si_mse.md", "\n".join(lines) + "\n")

@@ -12,8 +12,6 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-CAR_FOLLOWING_MODELS = ("ovm", "idm")
-
 
 def _finite(obj) -> None:
     for f in dataclasses.fields(obj):
@@ -140,6 +138,7 @@ class PlatoonConfig:
     idm: IDMConfig = field(default_factory=IDMConfig)
     heterogeneous: bool = False
     heterogeneity: HeterogeneityConfig = field(default_factory=HeterogeneityConfig)
+    v_max_head: float = 30.0  # m/s, the head's speed cap in its random walk
     head_noise_std: float = 2.0  # m/s^2, std of the head's random-walk acceleration
     init_noise: float = 0.0  # std of the initial spacing (m) and speed (m/s) perturbation
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -165,9 +164,16 @@ class PlatoonConfig:
         _require(self.a_min < self.a_max, self, "a_min", f"< a_max = {self.a_max}")
         _require(self.a_min < 0, self, "a_min", "< 0")
         _require(self.tau > 0, self, "tau", "> 0")
+        from jaxplatoon.car_following import MODELS
+
+        _require(self.model in MODELS, self, "model", f"one of {tuple(MODELS)}")
         _require(
-            self.model in CAR_FOLLOWING_MODELS, self, "model", f"one of {CAR_FOLLOWING_MODELS}"
+            not self.heterogeneous or MODELS[self.model].sample is not None,
+            self,
+            "heterogeneous",
+            f"False for model {self.model!r} (it has no heterogeneity ranges)",
         )
+        _require(self.v_max_head >= self.v_star, self, "v_max_head", f">= v_star = {self.v_star}")
         _require(self.head_noise_std >= 0, self, "head_noise_std", ">= 0")
         _require(self.init_noise >= 0, self, "init_noise", ">= 0")
         _require(self.v_star <= self.ovm.v_max, self, "v_star", f"<= ovm.v_max = {self.ovm.v_max}")
@@ -180,3 +186,47 @@ class PlatoonConfig:
     def followers(self) -> tuple[int, ...]:
         """Indices of the HDVs behind the CAV."""
         return tuple(range(self.cav + 1, self.n))
+
+
+def config_to_dict(config) -> dict:
+    """A config dataclass (nested ones included) as plain JSON-ready values."""
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(cls, data, where: str = "config"):
+    """Rebuild the frozen dataclass ``cls`` from :func:`config_to_dict`'s output, recursively.
+
+    Nested dataclasses are rebuilt from their dicts and lists become tuples; every class
+    validates itself as it is built. A missing or unknown key, a value of the wrong kind
+    or an invalid value raises a ``ValueError`` naming ``where`` (e.g. the file) and the
+    field, e.g. ``runs/x/config.json: TrainConfig.platoon.n: missing``.
+    """
+    import typing
+
+    def build(cls, data, path):
+        if not isinstance(data, dict):
+            raise ValueError(f"{where}: {path} must be an object, got {data!r}")
+        hints = typing.get_type_hints(cls)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"{where}: {path}.{unknown[0]}: unknown field")
+        missing = sorted(names - set(data))
+        if missing:
+            raise ValueError(f"{where}: {path}.{missing[0]}: missing")
+        values = {}
+        for name in names:
+            value, kind = data[name], hints[name]
+            if dataclasses.is_dataclass(kind):
+                value = build(kind, value, f"{path}.{name}")
+            elif typing.get_origin(kind) is tuple:
+                if not isinstance(value, list | tuple):
+                    raise ValueError(f"{where}: {path}.{name}: must be a list, got {value!r}")
+                value = tuple(value)
+            values[name] = value
+        try:
+            return cls(**values)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{where}: {path}: {err}") from None
+
+    return build(cls, data, cls.__name__)

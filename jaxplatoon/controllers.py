@@ -34,6 +34,12 @@ def zero_accel(key, obs, state, params):
 
 BUILTIN: dict[str, Policy] = {"car_following": car_following, "zero": zero_accel}
 
+# The controllers PPO trains (paper Sec. "Simulation Results"): without a safety layer,
+# with it and the nominal HDV model ("without SI"), and with it and online learned SI.
+LEARNING_CONTROLLERS = ("ppo", "safe_rl", "safe_rl_si")
+# The paper's four controllers.
+CONTROLLERS = ("car_following", *LEARNING_CONTROLLERS)
+
 
 def as_policy(controller) -> Policy:
     """A policy from a built-in name, a full policy, or a plain callable ``obs -> u``.

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxplatoon import scenarios
-from jaxplatoon.car_following import idm_params, ovm_params, sample_ovm_params
+from jaxplatoon.car_following import driver_params
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.dynamics import assemble_accelerations, euler_step
 
@@ -77,15 +77,7 @@ def make_params(
 ) -> EnvParams:
     """EnvParams from a config. With ``config.heterogeneous`` a ``key`` draws the drivers."""
     n = config.n
-    if config.model == "ovm":
-        if config.heterogeneous:
-            if key is None:
-                raise ValueError("heterogeneous drivers need a key to sample their parameters")
-            cf = sample_ovm_params(key, n, config.ovm, config.heterogeneity)
-        else:
-            cf = ovm_params(config.ovm, n)
-    else:
-        cf = idm_params(config.idm, n)
+    cf = driver_params(config, key)
     r = config.reward
     reward = RewardParams(
         *(
@@ -110,7 +102,7 @@ def make_params(
         a_min=_f32(config.a_min),
         a_max=_f32(config.a_max),
         tau=_f32(config.tau),
-        v_max_head=_f32(config.ovm.v_max),
+        v_max_head=_f32(config.v_max_head),
         head_noise_std=_f32(config.head_noise_std),
         init_noise=_f32(config.init_noise),
         cf=cf,

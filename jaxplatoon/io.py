@@ -29,3 +29,22 @@ def atomic_write_bytes(path, data: bytes) -> None:
 def atomic_write_text(path, text: str) -> None:
     """Text counterpart of :func:`atomic_write_bytes` (UTF-8)."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def format_cell(x) -> str:
+    """A table cell: floats to 4 significant digits (scientific when tiny or huge)."""
+    if isinstance(x, float):
+        if x == 0 or 1e-3 <= abs(x) < 1e6:
+            return f"{x:.4g}"
+        return f"{x:.3e}"
+    return str(x)
+
+
+def markdown_table(columns, rows, fmt=str) -> str:
+    """A markdown table: ``columns`` (names), ``rows`` (sequences of cells, or dicts keyed
+    by column, a missing key an empty cell), each cell passed through ``fmt``."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        cells = [r.get(c, "") for c in columns] if isinstance(r, dict) else list(r)
+        lines.append("| " + " | ".join(fmt(c) for c in cells) + " |")
+    return "\n".join(lines)

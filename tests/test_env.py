@@ -284,3 +284,10 @@ def test_platoon_config_validation(changes, field):
 def test_component_config_validation(cls, changes, field):
     with pytest.raises(ValueError, match=rf"{cls.__name__}\.{field}"):
         cls(**changes)
+
+
+def test_heterogeneous_idm_drivers_are_rejected_by_name():
+    """IDM has no heterogeneity ranges: asking for heterogeneous IDM drivers is an error,
+    not identical drivers in disguise."""
+    with pytest.raises(ValueError, match="PlatoonConfig.heterogeneous"):
+        jp.PlatoonConfig(model="idm", heterogeneous=True)

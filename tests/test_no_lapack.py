@@ -22,8 +22,7 @@ import pytest
 
 import jaxplatoon as jp
 from jaxplatoon import si
-from jaxplatoon.ppo import LEARNING_CONTROLLERS, TrainConfig, make_trainer, networks
-from jaxplatoon.ppo.run import trained_policy
+from jaxplatoon.ppo import LEARNING_CONTROLLERS, TrainConfig, make_trainer, networks, trained_policy
 from jaxplatoon.si import evaluate, rls
 from jaxplatoon.testing import lapack_calls
 

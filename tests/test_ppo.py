@@ -13,7 +13,8 @@ import pytest
 import jaxplatoon as jp
 from jaxplatoon import cbf, safety
 from jaxplatoon.ppo import TrainConfig, make_train, make_trainer, policy_mean
-from jaxplatoon.ppo.run import load_run, train_run
+from jaxplatoon.ppo.checkpoint import load_run
+from jaxplatoon.ppo.run import train_run
 
 SMALL = TrainConfig(
     num_envs=16,
@@ -44,7 +45,7 @@ def test_ppo_ratio_is_one_before_the_first_update(qp):
 def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
     cfg = SMALL.replace(qp_method=qp)
     init, _ = make_trainer(cfg)
-    params = jax.jit(init)(jax.random.key(0)).params
+    params = jax.jit(init)(jax.random.key(0)).agent
     p = jp.make_params()
     f_hat = jnp.zeros(5)
 
@@ -73,11 +74,11 @@ def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
 def test_training_updates_cbf_gains_and_stays_finite():
     train = jax.jit(make_train(SMALL))
     runner, m = train(jax.random.key(1))
-    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(runner.params))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(runner.agent))
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(m))
     init_raw = cbf.init_cbf_params(2)
-    assert not np.allclose(runner.params["cbf"].raw_cav, init_raw.raw_cav)
-    k = cbf.gains(runner.params["cbf"], 0.1)
+    assert not np.allclose(runner.agent["cbf"].raw_cav, init_raw.raw_cav)
+    k = cbf.gains(runner.agent["cbf"], 0.1)
     assert 0 < float(k.k_cav) <= 10.0
 
 
@@ -103,9 +104,9 @@ def test_same_seed_same_result():
     train = jax.jit(make_train(SMALL))
     r1, m1 = train(jax.random.key(3))
     r2, m2 = train(jax.random.key(3))
-    assert _leaves_equal(r1.params, r2.params) and _leaves_equal(m1, m2)
+    assert _leaves_equal(r1.agent, r2.agent) and _leaves_equal(m1, m2)
     r3, _ = train(jax.random.key(4))
-    assert not _leaves_equal(r1.params, r3.params)
+    assert not _leaves_equal(r1.agent, r3.agent)
 
 
 def test_vmapped_seeds_equal_seeds_run_one_by_one():
@@ -114,7 +115,7 @@ def test_vmapped_seeds_equal_seeds_run_one_by_one():
     rv, mv = jax.jit(jax.vmap(train))(keys)
     for i in range(2):
         ri, mi = jax.jit(train)(keys[i])
-        for a, b in zip(jax.tree.leaves(rv.params), jax.tree.leaves(ri.params), strict=True):
+        for a, b in zip(jax.tree.leaves(rv.agent), jax.tree.leaves(ri.agent), strict=True):
             np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b), rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(
             np.asarray(mv["mean_step_reward"])[i],
@@ -127,31 +128,81 @@ def test_vmapped_seeds_equal_seeds_run_one_by_one():
 def test_resume_equals_uninterrupted(tmp_path):
     cfg = SMALL.replace(total_timesteps=16 * 64 * 6)
     full, rows_full = train_run(
-        cfg, tmp_path / "full", seed=7, progress=lambda s: None, evaluate_at_end=False
+        cfg, tmp_path / "full", seed=7, report=lambda s: None, evaluate_at_end=False
     )
     # interrupted after 2 updates (one checkpoint), then started again
     _, rows_part = train_run(
         cfg,
         tmp_path / "part",
         seed=7,
-        progress=lambda s: None,
+        report=lambda s: None,
         stop_after_updates=2,
         evaluate_at_end=False,
     )
     assert len(rows_part) == 2
     assert not (tmp_path / "part" / "status.json").exists()
     resumed, rows = train_run(
-        cfg, tmp_path / "part", seed=7, progress=lambda s: None, evaluate_at_end=False
+        cfg, tmp_path / "part", seed=7, report=lambda s: None, evaluate_at_end=False
     )
-    assert _leaves_equal(full.params, resumed.params)
+    assert _leaves_equal(full.agent, resumed.agent)
     assert _leaves_equal(full.si_state, resumed.si_state)
     assert rows == rows_full
     lines = (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["update"] for x in lines] == [1, 2, 3, 4, 5, 6]
     cfg2, restored = load_run(tmp_path / "part")
-    assert cfg2 == cfg and _leaves_equal(restored.params, full.params)
+    assert cfg2 == cfg and _leaves_equal(restored.agent, full.agent)
     with pytest.raises(ValueError, match="different configuration"):
-        train_run(cfg.replace(lr=1e-3), tmp_path / "part", seed=7, progress=lambda s: None)
+        train_run(cfg.replace(lr=1e-3), tmp_path / "part", seed=7, report=lambda s: None)
+
+    # a damaged newest checkpoint: reported by path, skipped for the newest one that
+    # restores (evaluate and resume alike), set aside on resume, nothing deleted
+    newest = tmp_path / "part" / "checkpoints" / "000006"
+    damaged = [f for f in newest.rglob("*") if f.is_file()]
+    for f in damaged:
+        f.write_bytes(b"\xff\xfe not a checkpoint")
+    said = []
+    _, older = load_run(tmp_path / "part", report=said.append)
+    assert int(older.update) == 4 and any(str(newest) in m for m in said), said
+    resumed, rows = train_run(
+        cfg, tmp_path / "part", seed=7, report=said.append, evaluate_at_end=False
+    )
+    assert _leaves_equal(full.agent, resumed.agent) and rows == rows_full
+    aside = list((tmp_path / "part" / "damaged_checkpoints").iterdir())
+    assert len(aside) == 1 and len([f for f in aside[0].rglob("*") if f.is_file()]) == len(damaged)
+
+
+def test_a_damaged_config_names_the_file_and_the_field(tmp_path):
+    from jaxplatoon.config import config_to_dict
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    doc = {"seed": 0, "config": config_to_dict(SMALL)}
+    cases = {
+        "missing": lambda d: d["config"]["platoon"].pop("tau"),
+        "unknown": lambda d: d["config"].update(learning_rate=1.0),
+        "invalid": lambda d: d["config"]["platoon"].update(n=2),
+    }
+    for what, damage in cases.items():
+        d = json.loads(json.dumps(doc))
+        damage(d)
+        (run_dir / "config.json").write_text(json.dumps(d))
+        with pytest.raises(ValueError, match="config.json") as err:
+            load_run(run_dir)
+        assert (
+            "platoon.tau"
+            if what == "missing"
+            else "learning_rate"
+            if what == "unknown"
+            else "PlatoonConfig.n"
+        ) in str(err.value), str(err.value)
+    (run_dir / "config.json").write_bytes(b"\xff\xfe")
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxplatoon", "evaluate", "--run-dir", str(run_dir)],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "config.json" in r.stderr
 
 
 def test_train_config_validation():

@@ -1,16 +1,23 @@
-"""PPO in Flax through the differentiable safety layer (spec section 5)."""
+"""PPO in Flax through the differentiable safety layer (spec section 5).
 
+Laid out like brax's agents: :mod:`.config` (``TrainConfig``, presets), :mod:`.networks`,
+:mod:`.losses` (GAE, the PPO loss), :mod:`.train` (``make_trainer``, ``make_train``),
+:mod:`.checkpoint` (orbax checkpoints, ``load_run``) and :mod:`.run` (the training loop
+on disk).
+"""
+
+from jaxplatoon.controllers import CONTROLLERS, LEARNING_CONTROLLERS
+from jaxplatoon.ppo.config import PRESETS, TrainConfig
+from jaxplatoon.ppo.losses import gae, ppo_loss
 from jaxplatoon.ppo.networks import Actor, Critic
 from jaxplatoon.ppo.train import (
-    CONTROLLERS,
-    LEARNING_CONTROLLERS,
-    PRESETS,
     RunnerState,
-    TrainConfig,
     Transition,
+    components,
     make_train,
     make_trainer,
     policy_mean,
+    trained_policy,
 )
 
 __all__ = [
@@ -22,7 +29,11 @@ __all__ = [
     "RunnerState",
     "TrainConfig",
     "Transition",
+    "components",
+    "gae",
     "make_train",
     "make_trainer",
     "policy_mean",
+    "ppo_loss",
+    "trained_policy",
 ]

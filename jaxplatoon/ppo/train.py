@@ -19,8 +19,6 @@ the same scan). ``car_following`` has nothing to train.
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import distrax
@@ -29,109 +27,9 @@ import jax.numpy as jnp
 import optax
 
 from jaxplatoon import cbf, env, safety, si
-from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.losses import gae, ppo_loss
 from jaxplatoon.ppo.networks import Actor, Critic
-
-LEARNING_CONTROLLERS = ("ppo", "safe_rl", "safe_rl_si")
-CONTROLLERS = ("car_following", *LEARNING_CONTROLLERS)
-DEFAULT_ESTIMATOR = {"ppo": "nominal", "safe_rl": "nominal", "safe_rl_si": "learned"}
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a training run needs. Validated when built."""
-
-    controller: str = "safe_rl_si"
-    num_envs: int = 64  # platoons collected in parallel
-    num_steps: int = 128  # rollout steps per platoon per update
-    total_timesteps: int = 409_600
-    update_epochs: int = 4
-    num_minibatches: int = 8
-    lr: float = 3e-4
-    anneal_lr: bool = True
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    ent_coef: float = 0.01
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    reward_scale: float = 0.01  # rewards are multiplied by this for learning only
-    init_log_std: float = 0.0
-    qp_method: str = "ipm"
-    estimator: str = ""  # "" = the controller's default (nominal / learned)
-    learned_si: si.LearnedSIConfig = field(default_factory=si.LearnedSIConfig)
-    platoon: PlatoonConfig = field(default_factory=PlatoonConfig)
-    updates_per_chunk: int = 5  # updates between progress reports and checkpoints
-
-    def __post_init__(self):
-        def need(ok, name, allowed):
-            if not ok:
-                raise ValueError(
-                    f"TrainConfig.{name} must be {allowed}, got {getattr(self, name)!r}"
-                )
-
-        need(
-            self.controller in LEARNING_CONTROLLERS, "controller", f"one of {LEARNING_CONTROLLERS}"
-        )
-        for name in (
-            "num_envs",
-            "num_steps",
-            "update_epochs",
-            "num_minibatches",
-            "updates_per_chunk",
-        ):
-            v = getattr(self, name)
-            need(isinstance(v, int) and v >= 1, name, "an integer >= 1")
-        need(
-            self.total_timesteps >= self.num_envs * self.num_steps,
-            "total_timesteps",
-            f">= num_envs * num_steps = {self.num_envs * self.num_steps}",
-        )
-        need(
-            (self.num_envs * self.num_steps) % self.num_minibatches == 0,
-            "num_minibatches",
-            "a divisor of num_envs * num_steps",
-        )
-        need(self.lr > 0, "lr", "> 0")
-        need(0 < self.gamma <= 1, "gamma", "in (0, 1]")
-        need(0 <= self.gae_lambda <= 1, "gae_lambda", "in [0, 1]")
-        need(self.clip_eps > 0, "clip_eps", "> 0")
-        need(self.ent_coef >= 0 and self.vf_coef >= 0, "ent_coef", ">= 0 (vf_coef too)")
-        need(self.max_grad_norm > 0, "max_grad_norm", "> 0")
-        need(self.reward_scale > 0, "reward_scale", "> 0")
-        need(self.qp_method in ("ipm", "exact", "qpax"), "qp_method", "ipm, exact or qpax")
-        need(self.estimator in ("", *si.ESTIMATORS), "estimator", f"'' or one of {si.ESTIMATORS}")
-
-    @property
-    def num_updates(self) -> int:
-        return self.total_timesteps // (self.num_envs * self.num_steps)
-
-    @property
-    def batch_size(self) -> int:
-        return self.num_envs * self.num_steps
-
-    @property
-    def estimator_kind(self) -> str:
-        return self.estimator or DEFAULT_ESTIMATOR[self.controller]
-
-    def replace(self, **changes) -> TrainConfig:
-        return dataclasses.replace(self, **changes)
-
-
-PRESETS = {
-    # The paper's hyperparameters and budget: 500 episodes x 400 steps, 2048 transitions per
-    # update (4 platoons x 512 steps), minibatch 64, 10 epochs.
-    "paper": TrainConfig(
-        num_envs=4,
-        num_steps=512,
-        total_timesteps=200_000,
-        update_epochs=10,
-        num_minibatches=32,
-        updates_per_chunk=8,
-    ),
-    # Wall-clock default: many platoons, large batches (what `make train` runs).
-    "fast": TrainConfig(),
-}
 
 
 class Transition(NamedTuple):
@@ -158,7 +56,7 @@ class Transition(NamedTuple):
 class RunnerState(NamedTuple):
     """Everything that evolves during training (a pytree: checkpointable, vmappable)."""
 
-    params: dict
+    agent: dict  # network and theta_cbf parameters: actor, critic, log_std, cbf
     opt_state: optax.OptState
     env_params: env.EnvParams  # leading platoon axis with heterogeneous drivers
     env_state: env.EnvState
@@ -179,15 +77,15 @@ def _env_params(config: TrainConfig, key):
     return env.make_params(pc)
 
 
-def policy_mean(params, obs, s, v, f_hat, env_params, safe_action):
+def policy_mean(agent, obs, s, v, f_hat, env_params, safe_action):
     """(mu, mu_s): the actor's mean and its safe projection (differentiable).
 
     ``safe_action`` is :func:`jaxplatoon.safety.make_safe_action`'s choice: the safety
     layer with its QP method, or the identity filter for PPO without one.
     """
-    mu = Actor().apply(params["actor"], obs, env_params.a_min, env_params.a_max)
+    mu = Actor().apply(agent["actor"], obs, env_params.a_min, env_params.a_max)
     st = env.EnvState(s=s, v=v, t=jnp.int32(0))
-    mu_s, _ = safe_action(params["cbf"], mu, st, f_hat, env_params)
+    mu_s, _ = safe_action(agent["cbf"], mu, st, f_hat, env_params)
     return mu, mu_s
 
 
@@ -199,6 +97,25 @@ def components(config: TrainConfig):
         config.estimator_kind, pc, per_platoon=pc.heterogeneous, learned_cfg=config.learned_si
     )
     return safety.make_safe_action(method), estimator
+
+
+def trained_policy(runner, config: TrainConfig):
+    """The trained controller for :func:`jaxplatoon.simulate`: the mean action through the
+    safety layer (for the safe controllers) with the final identification state."""
+    agent = jax.lax.stop_gradient(runner.agent)
+    safe_action, estimator = components(config)
+    si_state = runner.si_state
+    if estimator.platoon_axis is not None and si_state is not None:
+        si_state = jax.tree.map(lambda x: x[0], si_state)  # platoon 0's drivers' models
+
+    def policy(key, obs, state, env_params):
+        del key
+        f_hat = estimator.predict(si_state, state, env_params)
+        mu, mu_s = policy_mean(agent, obs, state.s, state.v, f_hat, env_params, safe_action)
+        u, info = safe_action(agent["cbf"], mu_s, state, f_hat, env_params)
+        return u, {"infeasible": info.infeasible, "u_safe": u - mu, "h_cav": info.h_cav}
+
+    return policy
 
 
 def make_train(config: TrainConfig):
@@ -244,7 +161,7 @@ def make_trainer(config: TrainConfig):
         k_env, k_actor, k_critic, k_si, k_reset, key = jax.random.split(key, 6)
         env_params = _env_params(config, k_env)
         dummy = jnp.zeros((obs_dim,))
-        params = {
+        agent = {
             "actor": Actor().init(k_actor, dummy, -5.0, 5.0),
             "critic": Critic().init(k_critic, dummy),
             "log_std": jnp.float32(config.init_log_std),
@@ -255,8 +172,8 @@ def make_trainer(config: TrainConfig):
         )
         si_state = estimator.init(k_si, B)
         return RunnerState(
-            params=params,
-            opt_state=tx.init(params),
+            agent=agent,
+            opt_state=tx.init(agent),
             env_params=env_params,
             env_state=env_state,
             obs=obs,
@@ -267,11 +184,11 @@ def make_trainer(config: TrainConfig):
         )
 
     def env_step(runner: RunnerState, key, env_params):
-        params = runner.params
+        agent = runner.agent
         k_act, k_env, k_si = jax.random.split(key, 3)
-        sigma = jnp.exp(params["log_std"])
+        sigma = jnp.exp(agent["log_std"])
 
-        frozen = jax.lax.stop_gradient(params)
+        frozen = jax.lax.stop_gradient(agent)
 
         def act(k, obs, state, ep, models):
             f_hat = estimator.predict(models, state, ep)
@@ -279,7 +196,7 @@ def make_trainer(config: TrainConfig):
             a = mu_s + sigma * jax.random.normal(k, ())
             logp = distrax.Normal(mu_s, sigma).log_prob(a)
             u, info = safe_action(frozen["cbf"], a, state, f_hat, ep)  # executed: a second pass
-            value = Critic().apply(params["critic"], obs)
+            value = Critic().apply(agent["critic"], obs)
             return f_hat, a, logp, u, info.infeasible, u - a, info.h_cav, value
 
         f_hat, a, logp, u, infeasible, u_safe, h_c, value = jax.vmap(
@@ -294,7 +211,7 @@ def make_trainer(config: TrainConfig):
         obs, nxt, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, p_axis))(
             jax.random.split(k_env, B), runner.env_state, u, env_params
         )
-        next_value = Critic().apply(params["critic"], info["final_obs"])
+        next_value = Critic().apply(agent["critic"], info["final_obs"])
         # online identification from the observed transition (collisions excluded)
         st0 = runner.env_state
         x, y = jax.vmap(
@@ -327,47 +244,15 @@ def make_trainer(config: TrainConfig):
         )
         return runner, tr
 
-    def gae(traj: Transition):
-        """Advantages with bootstrapping on truncation, none on termination."""
-
-        def body(carry, tr):
-            adv_next = carry
-            delta = tr.reward + config.gamma * tr.next_value * (1.0 - tr.terminated) - tr.value
-            done = (tr.terminated | tr.truncated).astype(jnp.float32)
-            adv = delta + config.gamma * config.gae_lambda * (1.0 - done) * adv_next
-            return adv, adv
-
-        _, adv = jax.lax.scan(body, jnp.zeros_like(traj.value[0]), traj, reverse=True)
-        return adv, adv + traj.value
-
-    def loss_fn(params, mb: Transition, adv, targets, env_params_mb):
+    def loss_fn(agent, mb: Transition, adv, targets, env_params_mb):
         def one(obs, s, v, f_hat, ep):
-            return policy_mean(params, obs, s, v, f_hat, ep, safe_action)[1]
+            return policy_mean(agent, obs, s, v, f_hat, ep, safe_action)[1]
 
         mu_s = jax.vmap(one, in_axes=(0, 0, 0, 0, p_axis))(
             mb.obs, mb.s, mb.v, mb.f_hat, env_params_mb
         )
-        sigma = jnp.exp(params["log_std"])
-        dist = distrax.Normal(mu_s, sigma)
-        logp = dist.log_prob(mb.action)
-        ratio = jnp.exp(logp - mb.logp)
-        adv_n = (adv - adv.mean()) / (adv.std() + 1e-8)
-        pg = -jnp.minimum(
-            ratio * adv_n, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * adv_n
-        ).mean()
-        value = Critic().apply(params["critic"], mb.obs)
-        v_clip = mb.value + jnp.clip(value - mb.value, -config.clip_eps, config.clip_eps)
-        v_loss = 0.5 * jnp.maximum((value - targets) ** 2, (v_clip - targets) ** 2).mean()
-        entropy = dist.entropy().mean()
-        total = pg + config.vf_coef * v_loss - config.ent_coef * entropy
-        return total, {
-            "policy_loss": pg,
-            "value_loss": v_loss,
-            "entropy": entropy,
-            "ratio_mean": ratio.mean(),
-            "ratio_max_dev": jnp.max(jnp.abs(ratio - 1.0)),
-            "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(),
-        }
+        value = Critic().apply(agent["critic"], mb.obs)
+        return ppo_loss(mu_s, jnp.exp(agent["log_std"]), value, mb, adv, targets, config)
 
     def update(runner: RunnerState):
         key, k_roll, k_perm = jax.random.split(runner.key, 3)
@@ -376,7 +261,7 @@ def make_trainer(config: TrainConfig):
         runner, traj = jax.lax.scan(
             lambda r, k: env_step(r, k, env_params), runner, jax.random.split(k_roll, T)
         )  # traj fields: (T, B, ...)
-        adv, targets = gae(traj)
+        adv, targets = gae(traj, config.gamma, config.gae_lambda)
 
         # flatten (T, B) -> (T*B); per-platoon params follow their platoon index
         def flat(x):
@@ -386,7 +271,7 @@ def make_trainer(config: TrainConfig):
         env_idx = jnp.tile(jnp.arange(B), T)
 
         def epoch(carry, k):
-            params, opt_state = carry
+            agent, opt_state = carry
             perm = jax.random.permutation(k, T * B)
             shuffled = jax.tree.map(lambda x: x[perm], data)
             idx_sh = env_idx[perm]
@@ -396,25 +281,23 @@ def make_trainer(config: TrainConfig):
             idx_mb = idx_sh.reshape((config.num_minibatches, -1))
 
             def minibatch(carry, inp):
-                params, opt_state = carry
+                agent, opt_state = carry
                 (tr, a, tg), ix = inp
                 ep_mb = jax.tree.map(lambda x: x[ix], env_params) if per_platoon else env_params
-                (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                    params, tr, a, tg, ep_mb
-                )
-                updates, opt_state = tx.update(grads, opt_state, params)
-                params = optax.apply_updates(params, updates)
+                (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(agent, tr, a, tg, ep_mb)
+                updates, opt_state = tx.update(grads, opt_state, agent)
+                agent = optax.apply_updates(agent, updates)
                 aux["grad_norm"] = optax.tree.norm(grads)
-                return (params, opt_state), aux
+                return (agent, opt_state), aux
 
-            return jax.lax.scan(minibatch, (params, opt_state), (mbs, idx_mb))
+            return jax.lax.scan(minibatch, (agent, opt_state), (mbs, idx_mb))
 
-        (params, opt_state), aux = jax.lax.scan(
-            epoch, (runner.params, runner.opt_state), jax.random.split(k_perm, config.update_epochs)
+        (agent, opt_state), aux = jax.lax.scan(
+            epoch, (runner.agent, runner.opt_state), jax.random.split(k_perm, config.update_epochs)
         )
         done = traj.terminated | traj.truncated
         n_done = jnp.sum(done)
-        k_gain = cbf.gains(params["cbf"], pc.dt)
+        k_gain = cbf.gains(agent["cbf"], pc.dt)
         metrics = {
             "update": runner.update + 1,
             "env_steps": (runner.update + 1) * T * B,
@@ -425,14 +308,14 @@ def make_trainer(config: TrainConfig):
             "infeasible": jnp.sum(traj.infeasible),
             "min_h_cav": jnp.min(traj.h_cav),
             "mean_abs_u_safe": jnp.mean(jnp.abs(traj.u_safe)),
-            "log_std": params["log_std"],
+            "log_std": agent["log_std"],
             "k_cav": k_gain.k_cav,
             "k_feas": k_gain.k_feas,
             **{k: v.mean() for k, v in aux.items()},
             "ratio_first_max_dev": aux["ratio_max_dev"][0, 0],
         }
         runner = runner._replace(
-            params=params, opt_state=opt_state, key=key, update=runner.update + 1
+            agent=agent, opt_state=opt_state, key=key, update=runner.update + 1
         )
         return runner, metrics
 

@@ -1,0 +1,123 @@
+"""Evaluation of controllers: the training scenario and the paper's test scenarios S1 and S2
+(spec section 7), as metrics and markdown tables.
+
+Needs nothing from PPO: any controller :func:`jaxplatoon.simulate` accepts (a built-in
+name, a policy, a trained policy from :func:`jaxplatoon.ppo.trained_policy`) is evaluated
+the same way.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxplatoon import env
+from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.io import markdown_table
+from jaxplatoon.rollout import simulate
+from jaxplatoon.scenarios import Disturbance, brake_ahead, surge_behind
+
+
+def scenario_suite() -> dict[str, Disturbance]:
+    """The paper's case studies, by name: S1 (HDV 1 or the head brakes at -4 m/s^2 for
+    2.5 s, then holds 2.5 s) and S2 (HDV 3 or 4 surges at +1 m/s^2 for 4 s, then holds 4 s)."""
+    return {
+        "S1 brake ahead (HDV 1, -4 m/s^2, 2.5 s + 2.5 s)": brake_ahead(vehicle=1, decel=4.0),
+        "S1 brake ahead (head, -4 m/s^2, 2.5 s + 2.5 s)": brake_ahead(vehicle=0, decel=4.0),
+        "S2 surge behind (HDV 3, +1 m/s^2, 4 s + 4 s)": surge_behind(vehicle=3, accel=1.0),
+        "S2 surge behind (HDV 4, +1 m/s^2, 4 s + 4 s)": surge_behind(vehicle=4, accel=1.0),
+    }
+
+
+def evaluate_controllers(
+    controllers: dict, platoon: PlatoonConfig, key, num_platoons=64, scenarios=None
+):
+    """Metrics of each controller on the training scenario and on each scenario of
+    ``scenarios`` (default :func:`scenario_suite`), all scenarios in one vmapped call."""
+    scenarios = scenario_suite() if scenarios is None else scenarios
+    base = env.make_params(platoon.replace(heterogeneous=False))
+    dists = list(scenarios.values())
+    sp = env.scenario_params(base, dists[0])
+    sp = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(dists), *jnp.shape(x))), sp)
+    sp = sp.replace(disturbance=jax.tree.map(lambda *xs: jnp.stack(xs), *dists))
+    out = {}
+    for name, pol in controllers.items():
+        res = {}
+        _, m = simulate(pol, base, key, num_platoons=num_platoons)
+        res["training scenario"] = {
+            "mean_return": float(m["return"].mean()),
+            "collision_rate": float(m["collision"].mean()),
+            "mean_headway": float(m["mean_headway"].mean()),
+            "string_stability": float(m["string_stability"].mean()),
+        }
+        _, m = simulate(pol, sp, key, num_platoons=len(dists), batched_params=True)
+        for i, sname in enumerate(scenarios):
+            res[sname] = {
+                "collision": bool(m["collision"][i]),
+                "min_spacing": [round(float(x), 3) for x in m["min_spacing"][i]],
+                "min_h_cav": float(m["min_h_cav"][i]),
+                "return": float(m["return"][i]),
+                "infeasible": int(m["infeasible"][i]) if "infeasible" in m else 0,
+            }
+        out[name] = res
+    return out
+
+
+def eval_markdown(ev: dict) -> str:
+    """The evaluation as markdown: one table for the training scenario, one per scenario."""
+    train_rows = [
+        [
+            name,
+            f"{r['mean_return']:.1f}",
+            f"{r['collision_rate']:.3f}",
+            f"{r['mean_headway']:.2f}",
+            f"{r['string_stability']:.3f}",
+        ]
+        for name, res in ev.items()
+        for r in [res["training scenario"]]
+    ]
+    lines = [
+        "# Evaluation",
+        "",
+        "## Training scenario (64 platoons, 400 steps, head random walk)",
+        "",
+        markdown_table(
+            [
+                "controller",
+                "mean return",
+                "collision rate",
+                "mean CAV headway (s)",
+                "string-stability ratio",
+            ],
+            train_rows,
+        ),
+    ]
+    scen_names = [k for k in next(iter(ev.values())) if k != "training scenario"]
+    for sname in scen_names:
+        rows = [
+            [
+                name,
+                r["collision"],
+                r["min_spacing"],
+                f"{r['min_h_cav']:.3f}",
+                r["infeasible"],
+            ]
+            for name, res in ev.items()
+            for r in [res[sname]]
+        ]
+        lines += [
+            "",
+            f"## {sname}",
+            "",
+            markdown_table(
+                [
+                    "controller",
+                    "collision",
+                    "min spacing (veh 1..n-1, m)",
+                    "min h_c (m)",
+                    "infeasible QPs",
+                ],
+                rows,
+            ),
+        ]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,111 @@
+"""Training configuration: :class:`TrainConfig` and the presets (spec section 5)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.controllers import LEARNING_CONTROLLERS
+from jaxplatoon.safety import FILTER_METHODS
+from jaxplatoon.si import ESTIMATORS
+from jaxplatoon.si.learned import LearnedSIConfig
+
+DEFAULT_ESTIMATOR = {"ppo": "nominal", "safe_rl": "nominal", "safe_rl_si": "learned"}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs. Validated when built."""
+
+    controller: str = "safe_rl_si"
+    num_envs: int = 64  # platoons collected in parallel
+    num_steps: int = 128  # rollout steps per platoon per update
+    total_timesteps: int = 409_600
+    update_epochs: int = 4
+    num_minibatches: int = 8
+    lr: float = 3e-4
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    reward_scale: float = 0.01  # rewards are multiplied by this for learning only
+    init_log_std: float = 0.0
+    qp_method: str = "ipm"
+    estimator: str = ""  # "" = the controller's default (nominal / learned)
+    learned_si: LearnedSIConfig = field(default_factory=LearnedSIConfig)
+    platoon: PlatoonConfig = field(default_factory=PlatoonConfig)
+    updates_per_chunk: int = 5  # updates between progress reports and checkpoints
+
+    def __post_init__(self):
+        def need(ok, name, allowed):
+            if not ok:
+                raise ValueError(
+                    f"TrainConfig.{name} must be {allowed}, got {getattr(self, name)!r}"
+                )
+
+        need(
+            self.controller in LEARNING_CONTROLLERS, "controller", f"one of {LEARNING_CONTROLLERS}"
+        )
+        for name in (
+            "num_envs",
+            "num_steps",
+            "update_epochs",
+            "num_minibatches",
+            "updates_per_chunk",
+        ):
+            v = getattr(self, name)
+            need(isinstance(v, int) and v >= 1, name, "an integer >= 1")
+        need(
+            self.total_timesteps >= self.num_envs * self.num_steps,
+            "total_timesteps",
+            f">= num_envs * num_steps = {self.num_envs * self.num_steps}",
+        )
+        need(
+            (self.num_envs * self.num_steps) % self.num_minibatches == 0,
+            "num_minibatches",
+            "a divisor of num_envs * num_steps",
+        )
+        need(self.lr > 0, "lr", "> 0")
+        need(0 < self.gamma <= 1, "gamma", "in (0, 1]")
+        need(0 <= self.gae_lambda <= 1, "gae_lambda", "in [0, 1]")
+        need(self.clip_eps > 0, "clip_eps", "> 0")
+        need(self.ent_coef >= 0 and self.vf_coef >= 0, "ent_coef", ">= 0 (vf_coef too)")
+        need(self.max_grad_norm > 0, "max_grad_norm", "> 0")
+        need(self.reward_scale > 0, "reward_scale", "> 0")
+        need(self.qp_method in FILTER_METHODS, "qp_method", f"one of {FILTER_METHODS}")
+        need(self.estimator in ("", *ESTIMATORS), "estimator", f"'' or one of {ESTIMATORS}")
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_timesteps // (self.num_envs * self.num_steps)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def estimator_kind(self) -> str:
+        return self.estimator or DEFAULT_ESTIMATOR[self.controller]
+
+    def replace(self, **changes) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS = {
+    # The paper's hyperparameters and budget: 500 episodes x 400 steps, 2048 transitions per
+    # update (4 platoons x 512 steps), minibatch 64, 10 epochs.
+    "paper": TrainConfig(
+        num_envs=4,
+        num_steps=512,
+        total_timesteps=200_000,
+        update_epochs=10,
+        num_minibatches=32,
+        updates_per_chunk=8,
+    ),
+    # Wall-clock default: many platoons, large batches (what `make train` runs).
+    "fast": TrainConfig(),
+}
