@@ -10,6 +10,8 @@ from pathlib import Path
 
 import jax
 
+from jaxplatoon.io import format_cell, markdown_table
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -67,18 +69,7 @@ def save(name: str, meta: dict, rows: list[dict], columns: list[str], notes: str
     ]
     if notes:
         lines += [notes, ""]
-    lines.append("| " + " | ".join(columns) + " |")
-    lines.append("|" + "---|" * len(columns))
-    for r in rows:
-        lines.append("| " + " | ".join(_fmt(r.get(c, "")) for c in columns) + " |")
+    lines.append(markdown_table(columns, rows, format_cell))
     text = "\n".join(lines) + "\n"
     (RESULTS / f"{name}.md").write_text(text)
     print(text)
-
-
-def _fmt(x) -> str:
-    if isinstance(x, float):
-        if x == 0 or 1e-3 <= abs(x) < 1e6:
-            return f"{x:.4g}"
-        return f"{x:.3e}"
-    return str(x)

@@ -111,25 +111,25 @@ class CarFollowingModel(NamedTuple):
     """A human driver model behind one interface: register it once in :data:`MODELS`.
 
     - ``accel(s, v, v_prev, cf_params) -> a``: the unsaturated acceleration, broadcasting;
-    - ``params(platoon_config, n) -> cf_params``: identical drivers from the config;
+    - ``from_config(platoon_config, n) -> cf_params``: identical drivers from the config;
     - ``sample(key, platoon_config, n) -> cf_params``: per-vehicle heterogeneous drivers,
       or None when the model has no heterogeneity ranges (then
       ``PlatoonConfig(heterogeneous=True)`` is rejected for it).
     """
 
     accel: Callable
-    params: Callable
+    from_config: Callable
     sample: Callable | None
 
 
 MODELS: dict[str, CarFollowingModel] = {
     "ovm": CarFollowingModel(
         accel=ovm,
-        params=lambda config, n: ovm_params(config.ovm, n),
+        from_config=lambda config, n: ovm_params(config.ovm, n),
         sample=lambda key, config, n: sample_ovm_params(key, n, config.ovm, config.heterogeneity),
     ),
     "idm": CarFollowingModel(
-        accel=idm, params=lambda config, n: idm_params(config.idm, n), sample=None
+        accel=idm, from_config=lambda config, n: idm_params(config.idm, n), sample=None
     ),
 }
 
@@ -148,7 +148,7 @@ def driver_params(config: PlatoonConfig, key=None):
     config, or with ``config.heterogeneous`` drawn per vehicle with ``key``."""
     spec = MODELS[config.model]
     if not config.heterogeneous:
-        return spec.params(config, config.n)
+        return spec.from_config(config, config.n)
     if key is None:
         raise ValueError("heterogeneous drivers need a key to sample their parameters")
     return spec.sample(key, config, config.n)

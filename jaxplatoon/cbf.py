@@ -189,20 +189,28 @@ def solve_exact(t: CBFTerms, u_rl, b=None) -> jax.Array:
     """Exact minimiser u of the 1-D convex piecewise quadratic on [a_min, upper_bound].
 
     For each set A of followers whose slack is active the stationary point is
-    ``u_A = (u_rl - tau sum_A b_j c_j) / (1 + tau^2 sum_A b_j)``; the true unconstrained
-    minimiser is one of them, and by convexity the constrained one is its clip to the
-    interval, so the best clipped candidate is exact. 2^n_f candidates, differentiable
-    through the selected one. Assumes a feasible interval (see :func:`is_infeasible`).
+    ``u_A = (u_rl - tau sum_A b_j c_j) / (1 + tau^2 sum_A b_j)``. The unconstrained
+    minimiser is the candidate whose own active set is A (``c_j + tau u_A < 0`` exactly
+    for j in A): the objective's derivative is increasing, so that candidate is its root.
+    By convexity the constrained minimiser is its clip to the interval. The candidate is
+    chosen by that consistency test rather than by comparing objective values, which tie
+    in float32 (costs of order 10^2 carry errors of order 10^-5) and picked a wrong
+    candidate; where round-off leaves no candidate consistent (u at a breakpoint, where
+    neighbouring candidates agree) the one with the fewest inconsistent followers is
+    taken. 2^n_f candidates, differentiable through the selected one. Assumes a feasible
+    interval (see :func:`is_infeasible`).
     """
     nf = t.c_followers.shape[-1]
-    b = jnp.ones((nf,), t.h_cav.dtype) if b is None else b
+    dtype = t.h_cav.dtype
+    b = jnp.ones((nf,), dtype) if b is None else b
     lo, hi = t.a_min, jnp.maximum(upper_bound(t), t.a_min)
-    masks = jnp.array([[(a >> j) & 1 for j in range(nf)] for a in range(2**nf)], t.h_cav.dtype)
+    masks = jnp.array([[(a >> j) & 1 for j in range(nf)] for a in range(2**nf)], dtype)
     if nf == 0:
-        masks = jnp.zeros((1, 0), t.h_cav.dtype)
+        masks = jnp.zeros((1, 0), dtype)
     num = u_rl - t.tau * (masks @ (b * t.c_followers))
     den = 1.0 + t.tau**2 * (masks @ b)
-    cand = jnp.clip(num / den, lo, hi)
-    costs = jax.vmap(lambda u: objective(t, u_rl, u, b))(cand)
-    best = jnp.argmin(jax.lax.stop_gradient(costs))
-    return cand[best]
+    stationary = num / den
+    active = (t.c_followers + t.tau * stationary[:, None]) < 0  # (2^n_f, n_f)
+    mismatches = jnp.sum(active != (masks > 0), axis=-1)
+    best = jnp.argmin(jax.lax.stop_gradient(mismatches))
+    return jnp.clip(stationary[best], lo, hi)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -127,13 +128,30 @@ def simulate(
       >>> bool(m["collision"].any())
       False
     """
-    policy = as_policy(controller)
     T = params.episode_steps if steps is None else int(steps)
+    keys = jax.random.split(key, num_platoons)
+    return _compiled(controller, T, batched_params)(keys, params)
+
+
+@functools.lru_cache(maxsize=128)
+def _cached(controller, T: int, batched_params: bool):
+    return _build(controller, T, batched_params)
+
+
+def _build(controller, T: int, batched_params: bool):
+    policy = as_policy(controller)
 
     def one(k, p):
         traj = rollout(policy, k, p, T)
         return traj, metrics(traj, p)
 
-    keys = jax.random.split(key, num_platoons)
-    in_axes = (0, 0 if batched_params else None)
-    return jax.jit(jax.vmap(one, in_axes=in_axes))(keys, params)
+    return jax.jit(jax.vmap(one, in_axes=(0, 0 if batched_params else None)))
+
+
+def _compiled(controller, T: int, batched_params: bool):
+    """The jitted batched rollout of ``controller``, built once per (controller, T, batched)
+    so that calling :func:`simulate` again with the same controller does not retrace."""
+    try:
+        return _cached(controller, T, batched_params)
+    except TypeError:  # an unhashable controller: build afresh
+        return _build(controller, T, batched_params)

@@ -291,3 +291,17 @@ def test_heterogeneous_idm_drivers_are_rejected_by_name():
     not identical drivers in disguise."""
     with pytest.raises(ValueError, match="PlatoonConfig.heterogeneous"):
         jp.PlatoonConfig(model="idm", heterogeneous=True)
+
+
+def test_simulate_does_not_retrace_for_the_same_controller():
+    traces = []
+
+    def controller(obs):
+        traces.append(1)  # runs once per trace, never per step
+        return 0.0
+
+    p = jp.make_params()
+    _, m1 = jp.simulate(controller, p, jax.random.key(0), num_platoons=2, steps=5)
+    _, m2 = jp.simulate(controller, p, jax.random.key(1), num_platoons=2, steps=5)
+    assert len(traces) == 1
+    assert not np.array_equal(np.asarray(m1["return"]), np.asarray(m2["return"]))

@@ -249,3 +249,12 @@ def test_cli_watchdog_dumps_the_stacks_of_a_running_command(tmp_path):
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "most recent call first" in r.stderr and "File " in r.stderr
+
+
+def test_a_short_training_run_through_the_qpax_layer():
+    """``--qp qpax`` (implicit backend) trains: finite, ratio 1 before the first step."""
+    cfg = SMALL.replace(qp_method="qpax", total_timesteps=16 * 64 * 2, updates_per_chunk=1)
+    runner, m = jax.jit(make_train(cfg))(jax.random.key(0))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(runner.agent))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(m))
+    assert float(m["ratio_first_max_dev"][0]) <= 1e-4

@@ -152,7 +152,23 @@ def test_generic_qp_gradients_match_finite_differences(polish):
                 )
 
 
-def test_ipm_no_nan_over_a_million_float32_instances():
+def _harder(t, u, key):
+    """Scale the instances towards the solver's limits: |u_rl| from 1e-2 to 1e3 times its
+    draw, follower terms from 1e-2 to 1e2 times theirs, and on half the lanes an interval
+    [a_min, ub] only 1e-7 to 1 m/s^2 wide (a nearly degenerate vertex)."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    n = u.shape[0]
+    u = u * 10.0 ** jax.random.uniform(k1, (n,), minval=-2.0, maxval=3.0)
+    c = t.c_followers * 10.0 ** jax.random.uniform(k2, (n, 1), minval=-2.0, maxval=2.0)
+    width = 10.0 ** jax.random.uniform(k3, (n,), minval=-7.0, maxval=0.0)
+    narrow = jax.random.bernoulli(k4, 0.5, (n,))
+    ub = jnp.where(narrow, t.a_min + width, t.ub_cbf)
+    return t._replace(c_followers=c, ub_cbf=ub), u
+
+
+def test_ipm_no_nan_on_hard_float32_instances():
+    """Values and gradients finite on 100,000 float32 instances: the six generator kinds
+    (infeasible lanes through the filter's surrogate) and the same pushed to extremes."""
     f = _solve_u("ipm")
     grad_f = jax.jit(
         jax.vmap(
@@ -162,8 +178,10 @@ def test_ipm_no_nan_over_a_million_float32_instances():
             )
         )
     )
-    for i in range(5):
-        t, u, _ = testing.random_cbf_instances(jax.random.key(100 + i), 200_000)
+    for i, hard in enumerate((False, True)):
+        t, u, _ = testing.random_cbf_instances(jax.random.key(100 + i), 50_000)
+        if hard:
+            t, u = _harder(t, u, jax.random.key(200))
         assert np.isfinite(np.asarray(f(t, u))).all()
         gt, gu = grad_f(t, u)
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves((gt, gu)))
@@ -180,6 +198,19 @@ def test_ipm_freezes_converged_lanes_and_reports_status():
     assert info.iterations.max() <= 60
     assert float(info.converged.mean()) > 0.95
     assert np.asarray(info.s).min() > 0 and np.asarray(info.z).min() > 0  # stayed interior
+
+    # Freezing itself: a lane that converged within 6 iterations holds exactly the same
+    # iterate whether the batch stops at 6 iterations or runs on to 60 for slower lanes.
+    def raw(t, u, max_iter):
+        Q, q, G, h = cbf.qp_matrices(_feasible(t), u)
+        return ipm.ipm_solve(Q, q, G, h, max_iter=max_iter, tol=1e-6, unroll=1)
+
+    x6, i6 = jax.jit(jax.vmap(lambda t, u: raw(t, u, 6)))(t, u)
+    x60, i60 = jax.jit(jax.vmap(lambda t, u: raw(t, u, 60)))(t, u)
+    early = np.asarray(i6.converged)
+    assert 0.2 < early.mean() and np.asarray(i60.iterations).max() > 6  # both kinds exist
+    for a, b in ((x6, x60), (i6.s, i60.s), (i6.z, i60.z), (i6.iterations, i60.iterations)):
+        np.testing.assert_array_equal(np.asarray(a)[early], np.asarray(b)[early])
 
 
 def test_solve_qp_errors_name_the_problem():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxplatoon as jp
-from jaxplatoon import cbf, safety
+from jaxplatoon import cbf, safety, testing
 
 PARAMS = jp.make_params()
 NF = 2
@@ -34,7 +34,7 @@ def test_gain_reparameterisation():
         cbf.init_cbf_params(NF, 0.1, k_cbf=20.0)
 
 
-@pytest.mark.parametrize("method", ["ipm", "qpax", "exact"])
+@pytest.mark.parametrize("method", ["ipm", "qpax"])
 def test_methods_agree_on_environment_states(method):
     keys = jax.random.split(jax.random.key(0), 512)
     s = 20.0 + 8.0 * jax.random.normal(keys[0], (512, 5))
@@ -49,7 +49,7 @@ def test_methods_agree_on_environment_states(method):
 
     u_m, info = jax.jit(jax.vmap(lambda *a: f(*a, method)))(s, v, u_rl, f_hat)
     u_e, _ = jax.jit(jax.vmap(lambda *a: f(*a, "exact")))(s, v, u_rl, f_hat)
-    tol = 1e-6 if method == "exact" else (1e-4 if method == "ipm" else 2e-3)
+    tol = 1e-4 if method == "ipm" else 2e-3
     np.testing.assert_allclose(u_m, u_e, atol=tol)
     # every hard constraint holds at the returned action where the QP was feasible
     feas = ~np.asarray(info.infeasible)
@@ -113,13 +113,12 @@ def test_infeasible_gives_full_braking_a_flag_and_zero_gradient():
         k = cbf.gains(theta, PARAMS.dt)
         return safety.safety_filter(u_rl, st, jnp.zeros(5), k, PARAMS, method=method)
 
-    for method in ("ipm", "qpax", "exact"):
-        u, info = jax.jit(lambda u, th, m=method: f(u, th, m))(2.0, theta)
+    for method in ("ipm", "qpax", "exact"):  # value and gradient from one compilation
+        (u, info), (g_u, g_th) = jax.jit(
+            jax.value_and_grad(lambda u, th, m=method: f(u, th, m), argnums=(0, 1), has_aux=True)
+        )(2.0, theta)
         assert bool(info.infeasible)
         assert float(u) == -5.0
-        g_u, g_th = jax.jit(jax.grad(lambda u, th, m=method: f(u, th, m)[0], argnums=(0, 1)))(
-            2.0, theta
-        )
         assert float(g_u) == 0.0
         assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g_th))
 
@@ -189,3 +188,90 @@ def test_follower_cbfs_raise_the_minimum_follower_spacing_in_s2():
         out[followers] = np.asarray(m["min_spacing"][:, 2])  # vehicle 3's gap to the CAV
     assert (out[True] >= out[False] - 1e-4).all()
     assert (out[True] - out[False]).mean() > 1.0
+
+
+def _oracle_u(t, u_rl):
+    """Independent float64 NumPy oracle: every clipped stationary point of the slack
+    patterns, the one of least objective value (no float32 ties in float64)."""
+    c = np.asarray(t.c_followers, np.float64)
+    u_rl = np.asarray(u_rl, np.float64)
+    tau, a_min, a_max = 0.3, -5.0, 5.0
+    hi = np.maximum(
+        np.minimum(np.minimum(np.asarray(t.ub_cbf, np.float64), np.asarray(t.ub_feas)), a_max),
+        a_min,
+    )
+    nf = c.shape[-1]
+    masks = np.array([[(a >> j) & 1 for j in range(nf)] for a in range(2**nf)], np.float64)
+    cand = (u_rl[:, None] - tau * c @ masks.T) / (1.0 + tau**2 * masks.sum(1))
+    cand = np.clip(cand, a_min, hi[:, None])
+    sig = np.maximum(0.0, -(c[:, None, :] + tau * cand[:, :, None]))
+    cost = (cand - u_rl[:, None]) ** 2 + (sig**2).sum(-1)
+    return cand[np.arange(len(u_rl)), cost.argmin(1)], hi
+
+
+@pytest.fixture(scope="module")
+def float32_instances():
+    t, u_rl, _ = testing.random_cbf_instances(jax.random.key(11), 6 * 2048)
+    u_rl = jnp.clip(u_rl, -10.0, 10.0)
+    feasible = ~np.asarray(jax.vmap(cbf.is_infeasible)(t))
+    u_star, hi = _oracle_u(t, u_rl)
+    c = np.asarray(t.c_followers, np.float64)
+    ub_cbf = np.asarray(t.ub_cbf, np.float64)
+    binds = {
+        "CAV CBF": np.isclose(u_star, ub_cbf, atol=1e-6) & (hi < 5.0),
+        "follower slack": ((c + 0.3 * u_star[:, None]) < -1e-6).any(1),
+        "actuator bound": np.isclose(np.abs(u_star), 5.0, atol=1e-6),
+        "nothing (u = u_rl)": np.isclose(u_star, np.asarray(u_rl), atol=1e-6),
+    }
+    shares = {k: float(v[feasible].mean()) for k, v in binds.items()}
+    print("binding shares among feasible instances:", shares, "feasible", feasible.mean())
+    return t, u_rl, feasible, u_star, shares
+
+
+@pytest.mark.parametrize("method", ["exact", "ipm", "qpax"])
+def test_float32_filter_agrees_with_a_float64_oracle(method, float32_instances):
+    """float32 exact, IPM and qpax (implicit backend, the default) within 1e-4 m/s^2 of an
+    independent float64 oracle, on instances where every kind of constraint binds."""
+    t, u_rl, feasible, u_star, shares = float32_instances
+    assert all(s >= 0.05 for s in shares.values()), shares
+
+    def solve(t, u):
+        if method == "exact":
+            return cbf.solve_exact(t, u)
+        Q, q, G, h = cbf.qp_matrices(t, u)
+        return u + jp.solve_qp(Q, q, G, h, method=method)[0]
+
+    u = np.asarray(jax.jit(jax.vmap(solve))(t, u_rl), np.float64)
+    err = np.abs(u - u_star)[feasible]
+    assert err.max() <= 1e-4, (method, err.max(), np.quantile(err, 0.999))
+
+
+def test_qpax_default_backend_gradients_are_finite_and_match_the_exact_ones():
+    """The qpax path's du/du_rl against the exact solution's, away from kinks."""
+    t, u_rl, _ = testing.random_cbf_instances(jax.random.key(12), 6 * 256)
+    u_rl = jnp.clip(u_rl, -10.0, 10.0)
+    feasible = ~np.asarray(jax.vmap(cbf.is_infeasible)(t))
+
+    def u_of(method):
+        def f(t, u):
+            Q, q, G, h = cbf.qp_matrices(t, u)
+            return u + jp.solve_qp(Q, q, G, h, method=method)[0]
+
+        return f if method != "exact" else cbf.solve_exact
+
+    g_q = np.asarray(jax.jit(jax.vmap(jax.grad(u_of("qpax"), argnums=1)))(t, u_rl))
+    g_e = np.asarray(jax.jit(jax.vmap(jax.grad(u_of("exact"), argnums=1)))(t, u_rl))
+    assert np.isfinite(g_q[feasible]).all()
+    # away from kinks (where the active set changes within +-1e-2) the gradients agree
+    u_lo = np.asarray(jax.vmap(cbf.solve_exact)(t, u_rl - 1e-2))
+    u_hi = np.asarray(jax.vmap(cbf.solve_exact)(t, u_rl + 1e-2))
+    smooth = feasible & np.isclose((u_hi - u_lo) / 2e-2, g_e, atol=1e-3)
+    assert smooth.mean() > 0.5
+    err = np.abs(g_q[smooth] - g_e[smooth])
+    print(
+        f"qpax gradient error: max {err.max():.3g}, p99 {np.quantile(err, 0.99):.3g}, "
+        f"share > 1e-2: {(err > 1e-2).mean():.4f} of {smooth.sum()}"
+    )
+    # an interior-point solution is smooth across a kink: a few lanes near one differ
+    # (measured: max 0.13, p99 0.025, 1.6 % of lanes beyond 1e-2)
+    assert np.median(err) <= 1e-3 and np.quantile(err, 0.99) <= 5e-2 and err.max() <= 0.2

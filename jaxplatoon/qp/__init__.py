@@ -4,8 +4,10 @@
 float32 and float64, differentiable with respect to Q, q, G and h.
 
 - ``method="ipm"`` (default): the project's interior-point method (:mod:`jaxplatoon.qp.ipm`);
-- ``method="qpax"``: ``qpax.solve_qp_primal`` with ``backend="e"`` (explicit) or ``"i"``
-  (implicit), for comparison.
+- ``method="qpax"``: ``qpax.solve_qp_primal``, for comparison, with its implicit backend
+  (``backend="i"``) by default. The explicit backend (``backend="e"``, qpax's own default)
+  must be asked for: on CBF-QPs it returned a wrong u (off by up to 5.3 m/s^2) on about
+  1.7 % of instances, and in float32 NaN gradients on some.
 
 The structured closed-form solution of the CBF-QP lives in :mod:`jaxplatoon.cbf`.
 """
@@ -41,7 +43,8 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
         1e-12 float64), ``unroll`` (2 iterations per loop trip), ``polish`` (True: finish
         with the exact active-set solution where it is valid, see
         :func:`jaxplatoon.qp.ipm.polish`);
-        "qpax": ``backend`` ("e" or "i") and the keywords of ``qpax.solve_qp_primal``.
+        "qpax": ``backend`` ("i", the default here, or "e": see the warning above) and the
+        keywords of ``qpax.solve_qp_primal``.
 
     Example:
       >>> import jax.numpy as jnp
@@ -74,6 +77,7 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
         m = q.shape[-1]
         A = jnp.zeros((0, m), q.dtype)
         b = jnp.zeros((0,), q.dtype)
+        options.setdefault("backend", "i")
         x = qpax.solve_qp_primal(Q, q, A, b, G, h, **options)
         return (x, None) if return_info else x
     raise ValueError(f"method must be one of {METHODS}, got {method!r}")

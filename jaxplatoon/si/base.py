@@ -101,3 +101,52 @@ def platoon_observe(update_one: Callable, per_platoon: bool) -> Callable:
         return models, jnp.mean(loss, axis=0)
 
     return observe
+
+
+def stateless(f_hat: Callable, n_pos: int, per_platoon: bool) -> Estimator:
+    """An estimator that learns nothing: its state is None and ``f_hat(env_state, params)``
+    is the estimate."""
+
+    def init(key, num_platoons: int = 1):
+        del key, num_platoons
+
+    def observe(key, state, x, y, mask):
+        del key, x, y, mask
+        return state, jnp.zeros((n_pos,))
+
+    def predict(state, env_state, params):
+        del state
+        return f_hat(env_state, params)
+
+    return Estimator(init, observe, predict, 0 if per_platoon else None)
+
+
+def model_estimator(
+    init_one: Callable,
+    update_one: Callable,
+    predict_one: Callable,
+    n: int,
+    cav: int,
+    s_star,
+    v_star,
+    per_platoon: bool,
+) -> Estimator:
+    """An estimator with one identified model per position (and per platoon).
+
+    Args:
+      init_one: ``key -> model``; update_one: ``(key, model, x (k, 3), y (k,), mask (k,))
+        -> (model, loss)``; predict_one: ``(model, x (..., 3)) -> acceleration``.
+    """
+    n_pos = len(positions(n, cav))
+
+    def predict(state, env_state, params):
+        del params
+        x = features(env_state.s, env_state.v, n, cav, s_star, v_star)
+        return scatter(jax.vmap(predict_one)(state, x), n, cav)
+
+    return Estimator(
+        init=stacked_init(init_one, n_pos, per_platoon),
+        observe=platoon_observe(update_one, per_platoon),
+        predict=predict,
+        platoon_axis=0 if per_platoon else None,
+    )

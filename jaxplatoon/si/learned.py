@@ -21,14 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxplatoon.si.base import (
-    Estimator,
-    features,
-    platoon_observe,
-    positions,
-    scatter,
-    stacked_init,
-)
+from jaxplatoon.si.base import Estimator, model_estimator
 from jaxplatoon.si.nominal import physics
 from jaxplatoon.si.replay import Replay, replay_add, replay_init, replay_sample
 
@@ -157,20 +150,13 @@ def make(
     """The learned :class:`~jaxplatoon.si.base.Estimator`: one physics-plus-MLP model per HDV
     position the safety layer reads (and per platoon with ``per_platoon``), each trained by
     one Adam step per observed environment step."""
-    n_pos = len(positions(n, cav))
 
     def update_one(key, model, x, y, mask):
         return update(key, observe(model, x, y, mask), cfg, s_star, v_star)
 
-    def predict_f_hat(state, env_state, params):
-        del params
-        x = features(env_state.s, env_state.v, n, cav, s_star, v_star)
-        pred = jax.vmap(lambda m, xi: predict(m.weights, xi, cfg, s_star, v_star))(state, x)
-        return scatter(pred, n, cav)
+    def predict_one(model, x):
+        return predict(model.weights, x, cfg, s_star, v_star)
 
-    return Estimator(
-        init=stacked_init(lambda key: init(key, cfg), n_pos, per_platoon),
-        observe=platoon_observe(update_one, per_platoon),
-        predict=predict_f_hat,
-        platoon_axis=0 if per_platoon else None,
+    return model_estimator(
+        lambda key: init(key, cfg), update_one, predict_one, n, cav, s_star, v_star, per_platoon
     )

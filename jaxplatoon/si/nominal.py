@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxplatoon.si.base import Estimator, features, positions, scatter
+from jaxplatoon.si.base import Estimator, features, positions, scatter, stateless
 
 
 def physics(alpha, x):
@@ -19,18 +19,10 @@ def make(
     n: int, cav: int, s_star: float, v_star: float, alphas=(1.0, 1.0, 1.0), per_platoon=False
 ) -> Estimator:
     """F_hat from :func:`physics` with the fixed ``alphas``."""
-    n_pos = len(positions(n, cav))
 
-    def init(key, num_platoons: int = 1):
-        del key, num_platoons
-
-    def observe(key, state, x, y, mask):
-        del key, x, y, mask
-        return state, jnp.zeros((n_pos,))
-
-    def predict(state, env_state, params):
-        del state, params
+    def f_hat(env_state, params):
+        del params
         x = features(env_state.s, env_state.v, n, cav, s_star, v_star)
         return scatter(physics(jnp.asarray(alphas, x.dtype), x), n, cav)
 
-    return Estimator(init, observe, predict, 0 if per_platoon else None)
+    return stateless(f_hat, len(positions(n, cav)), per_platoon)

@@ -19,14 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxplatoon.si.base import (
-    Estimator,
-    features,
-    platoon_observe,
-    positions,
-    scatter,
-    stacked_init,
-)
+from jaxplatoon.si.base import Estimator, model_estimator
 
 
 @dataclass(frozen=True)
@@ -122,20 +115,11 @@ def make(
 ) -> Estimator:
     """The RLS :class:`~jaxplatoon.si.base.Estimator`: one model per HDV position the safety
     layer reads (and per platoon with ``per_platoon``)."""
-    n_pos = len(positions(n, cav))
 
     def update_one(key, model, x, y, mask):
         del key
         return update(model, x, y, cfg, mask), jnp.zeros((), x.dtype)
 
-    def predict_f_hat(state, env_state, params):
-        del params
-        x = features(env_state.s, env_state.v, n, cav, s_star, v_star)
-        return scatter(jax.vmap(predict)(state, x), n, cav)
-
-    return Estimator(
-        init=stacked_init(lambda key: init(cfg), n_pos, per_platoon),
-        observe=platoon_observe(update_one, per_platoon),
-        predict=predict_f_hat,
-        platoon_axis=0 if per_platoon else None,
+    return model_estimator(
+        lambda key: init(cfg), update_one, predict, n, cav, s_star, v_star, per_platoon
     )
