@@ -15,7 +15,7 @@ train: $(STAMP)
 	$(PY) -m jaxplatoon train $(ARGS)
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 -q tests
+	$(PY) -m pytest -n 2 -q --doctest-modules jaxplatoon tests
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py

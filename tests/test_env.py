@@ -122,6 +122,12 @@ def test_heterogeneous_params_vmap_over_platoons():
     )
     # different drivers, different trajectories
     assert float(jnp.std(traj.v[:, -1, 3])) > 1e-3
+    # each platoon drives with its own drivers: platoon i equals an unbatched run of its params
+    for i in (0, 5):
+        p_i = jax.tree.map(lambda x, i=i: x[i], params)
+        key_i = jax.random.split(jax.random.key(1), 8)[i]
+        traj_i = jp.rollout(jp.as_policy("car_following"), key_i, p_i, 50)
+        np.testing.assert_allclose(traj.v[i], traj_i.v, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="key"):
         jp.make_params(cfg)
 
@@ -305,3 +311,36 @@ def test_simulate_does_not_retrace_for_the_same_controller():
     _, m2 = jp.simulate(controller, p, jax.random.key(1), num_platoons=2, steps=5)
     assert len(traces) == 1
     assert not np.array_equal(np.asarray(m1["return"]), np.asarray(m2["return"]))
+
+
+def test_rollout_metrics_on_a_hand_built_trajectory():
+    """Every metric against values worked out by hand (n = 3, CAV at 1, tau = 0.3, v* = 15)."""
+    p = jp.make_params(jp.PlatoonConfig(n=3, cav=1))
+    s = jnp.array([[0, 20, 20], [0, 10, 20], [0, 2, 20], [0, 20, 3], [0, 20, 20]], jnp.float32)
+    v = jnp.stack([jnp.full(5, 10.0), jnp.full(5, 10.0), jnp.full(5, 13.0)], axis=1)
+    traj = jp.Trajectory(
+        s=s,
+        v=v,
+        a=jnp.zeros((4, 3)),
+        u=jnp.zeros(4),
+        reward=jnp.array([-1.0, -2.0, 0.5, 0.0]),
+        terms={},
+        extras={
+            "infeasible": jnp.array([False, True, True, False]),
+            "u_safe": jnp.array([0.0, -1.0, 2.0, 1.0]),
+        },
+    )
+    m = jax.jit(jp.metrics)(traj, p)
+    assert not bool(m["collision"])
+    np.testing.assert_allclose(m["min_spacing"], [2.0, 3.0])
+    np.testing.assert_allclose(m["min_h_cav"], 2.0 - 3.0, rtol=1e-6)  # s_c - tau v_c, t = 2
+    assert int(m["steps_h_negative"]) == 1
+    np.testing.assert_allclose(m["min_h_followers"], [3.0 - 0.3 * 13.0], rtol=1e-6)
+    np.testing.assert_allclose(m["mean_headway"], (1.0 + 0.2 + 2.0 + 2.0) / 4, rtol=1e-6)
+    # tail energy 5 * (13 - 15)^2 = 20 over the head's 5 * (10 - 15)^2 = 125
+    np.testing.assert_allclose(m["string_stability"], 20.0 / 125.0, rtol=1e-6)
+    np.testing.assert_allclose(m["return"], -2.5)
+    assert int(m["infeasible"]) == 2
+    np.testing.assert_allclose(m["mean_abs_u_safe"], 1.0)
+    crashed = traj._replace(s=traj.s.at[3, 2].set(0.0))
+    assert bool(jax.jit(jp.metrics)(crashed, p)["collision"])

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import jaxplatoon as jp
-from jaxplatoon import cbf, safety
+from jaxplatoon import cbf, safety, si
 from jaxplatoon.ppo import TrainConfig, make_train, make_trainer, policy_mean
 from jaxplatoon.ppo.checkpoint import load_run
 from jaxplatoon.ppo.run import train_run
@@ -123,6 +123,34 @@ def test_vmapped_seeds_equal_seeds_run_one_by_one():
             rtol=1e-4,
             atol=1e-4,
         )
+
+
+def test_vmapped_safe_rl_si_seeds_do_not_interact():
+    """The paper's method (IPM safety layer, learned SI inside the scan) vmapped over seeds:
+    a seed trains the same whether it sits first or second in the batch and whoever its
+    neighbour is (one compilation; the ppo test above compares with unbatched runs)."""
+    cfg = SMALL.replace(
+        num_envs=4,
+        num_steps=16,
+        total_timesteps=4 * 16 * 2,
+        update_epochs=1,
+        num_minibatches=2,
+        qp_method="ipm",
+        estimator="learned",
+        learned_si=si.LearnedSIConfig(batch=16, buffer=256),
+    )
+    train = jax.jit(jax.vmap(make_train(cfg)))
+    k0, k1, k2 = jax.random.split(jax.random.key(5), 3)
+    ra, ma = train(jnp.stack([k0, k1]))
+    rb, mb = train(jnp.stack([k1, k2]))
+    for a, b in zip(
+        jax.tree.leaves((ra.agent, ra.si_state)),
+        jax.tree.leaves((rb.agent, rb.si_state)),
+        strict=True,
+    ):
+        np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ma["mean_step_reward"][1], mb["mean_step_reward"][0], rtol=1e-5)
+    assert not np.allclose(np.asarray(ra.agent["log_std"])[0], np.asarray(rb.agent["log_std"])[1])
 
 
 def test_resume_equals_uninterrupted(tmp_path):
@@ -258,3 +286,64 @@ def test_a_short_training_run_through_the_qpax_layer():
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(runner.agent))
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(m))
     assert float(m["ratio_first_max_dev"][0]) <= 1e-4
+
+
+def test_the_end_of_a_run_through_the_cli(tmp_path):
+    """train to completion (figures, evaluation, status), the "already complete" path,
+    evaluate --run-dir on the complete run, evaluate a built-in controller, and si-eval."""
+
+    def run(*args):
+        r = subprocess.run(
+            [sys.executable, "-m", "jaxplatoon", *args],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+        )
+        assert r.returncode == 0, (args, r.stderr[-3000:])
+        return r.stdout
+
+    tiny = [
+        "--controller",
+        "safe_rl",
+        "--qp",
+        "exact",
+        "--total-timesteps",
+        "256",
+        "--num-envs",
+        "4",
+        "--num-steps",
+        "32",
+        "--update-epochs",
+        "1",
+        "--num-minibatches",
+        "2",
+        "--updates-per-chunk",
+        "1",
+        "--run-dir",
+        "run",
+    ]
+    out = run("train", *tiny)
+    run_dir = tmp_path / "run"
+    for name in (
+        "config.json",
+        "metrics.jsonl",
+        "training_curve.png",
+        "eval.json",
+        "eval.md",
+        "status.json",
+    ):
+        assert (run_dir / name).stat().st_size > 0, name
+    assert (run_dir / "training_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["complete"] and status["updates"] == 2 and status["env_steps"] == 256
+    ev = json.loads((run_dir / "eval.json").read_text())
+    assert set(ev) == {"safe_rl", "car_following"} and len(ev["safe_rl"]) == 5
+    assert "# Evaluation" in out and "update    2/2" in out
+    again = run("train", *tiny)
+    assert "is complete" in again and "# Evaluation" in again
+    assert run("evaluate", "--run-dir", "run").count("| safe_rl |") == 5
+    assert run("evaluate", "--controller", "zero").count("| zero |") == 5
+    out = run("si-eval", "--steps", "30", "--platoons", "2", "--out", "si")
+    rows = json.loads((tmp_path / "si" / "si_mse.json").read_text())
+    assert len(rows) == 6 and all(r["mse_vehicle_4"] >= 0 for r in rows)
+    assert (tmp_path / "si" / "si_mse.md").read_text().count("|") > 20
