@@ -22,7 +22,10 @@ def _finite(obj) -> None:
                 raise ValueError(f"{type(obj).__name__}.{f.name} must be finite, got {value!r}")
 
 
-def _require(ok: bool, obj, name: str, allowed: str) -> None:
+def require(ok: bool, obj, name: str, allowed: str) -> None:
+    """The one validation helper of every config class: a ``ValueError`` naming the class,
+    the field, its allowed range and the value, e.g. ``PlatoonConfig.n must be an integer
+    >= 3, got 2``."""
     if not ok:
         raise ValueError(
             f"{type(obj).__name__}.{name} must be {allowed}, got {getattr(obj, name)!r}"
@@ -41,11 +44,11 @@ class OVMConfig:
 
     def __post_init__(self):
         _finite(self)
-        _require(self.alpha > 0, self, "alpha", "> 0")
-        _require(self.beta >= 0, self, "beta", ">= 0")
-        _require(self.s_st >= 0, self, "s_st", ">= 0")
-        _require(self.s_go > self.s_st, self, "s_go", f"> s_st = {self.s_st}")
-        _require(self.v_max > 0, self, "v_max", "> 0")
+        require(self.alpha > 0, self, "alpha", "> 0")
+        require(self.beta >= 0, self, "beta", ">= 0")
+        require(self.s_st >= 0, self, "s_st", ">= 0")
+        require(self.s_go > self.s_st, self, "s_go", f"> s_st = {self.s_st}")
+        require(self.v_max > 0, self, "v_max", "> 0")
 
 
 @dataclass(frozen=True)
@@ -62,8 +65,8 @@ class IDMConfig:
     def __post_init__(self):
         _finite(self)
         for name in ("v0", "time_gap", "a", "b", "delta"):
-            _require(getattr(self, name) > 0, self, name, "> 0")
-        _require(self.s0 >= 0, self, "s0", ">= 0")
+            require(getattr(self, name) > 0, self, name, "> 0")
+        require(self.s0 >= 0, self, "s0", ">= 0")
 
 
 @dataclass(frozen=True)
@@ -78,7 +81,7 @@ class HeterogeneityConfig:
         _finite(self)
         for name in ("alpha", "beta", "s_go"):
             lo_hi = getattr(self, name)
-            _require(
+            require(
                 len(lo_hi) == 2 and 0 < lo_hi[0] <= lo_hi[1],
                 self,
                 name,
@@ -103,13 +106,11 @@ class RewardConfig:
     def __post_init__(self):
         _finite(self)
         for name in ("w_stability", "w_efficiency", "w_safety", "kappa", "collision_penalty"):
-            _require(getattr(self, name) >= 0, self, name, ">= 0")
-        _require(self.headway_threshold > 0, self, "headway_threshold", "> 0")
-        _require(self.ttc_threshold > 0, self, "ttc_threshold", "> 0")
-        _require(
-            0 < self.ttc_floor < self.ttc_threshold, self, "ttc_floor", "in (0, ttc_threshold)"
-        )
-        _require(
+            require(getattr(self, name) >= 0, self, name, ">= 0")
+        require(self.headway_threshold > 0, self, "headway_threshold", "> 0")
+        require(self.ttc_threshold > 0, self, "ttc_threshold", "> 0")
+        require(0 < self.ttc_floor < self.ttc_threshold, self, "ttc_floor", "in (0, ttc_threshold)")
+        require(
             all(w >= 0 for w in self.follower_ttc_weights),
             self,
             "follower_ttc_weights",
@@ -145,38 +146,38 @@ class PlatoonConfig:
 
     def __post_init__(self):
         _finite(self)
-        _require(isinstance(self.n, int) and self.n >= 3, self, "n", "an integer >= 3")
-        _require(
+        require(isinstance(self.n, int) and self.n >= 3, self, "n", "an integer >= 3")
+        require(
             isinstance(self.cav, int) and 1 <= self.cav <= self.n - 1,
             self,
             "cav",
             f"an integer in [1, n-1] = [1, {self.n - 1}]",
         )
-        _require(self.dt > 0, self, "dt", "> 0")
-        _require(
+        require(self.dt > 0, self, "dt", "> 0")
+        require(
             isinstance(self.episode_steps, int) and self.episode_steps >= 1,
             self,
             "episode_steps",
             "an integer >= 1",
         )
-        _require(self.s_star > 0, self, "s_star", "> 0")
-        _require(self.v_star > 0, self, "v_star", "> 0")
-        _require(self.a_min < self.a_max, self, "a_min", f"< a_max = {self.a_max}")
-        _require(self.a_min < 0, self, "a_min", "< 0")
-        _require(self.tau > 0, self, "tau", "> 0")
+        require(self.s_star > 0, self, "s_star", "> 0")
+        require(self.v_star > 0, self, "v_star", "> 0")
+        require(self.a_min < self.a_max, self, "a_min", f"< a_max = {self.a_max}")
+        require(self.a_min < 0, self, "a_min", "< 0")
+        require(self.tau > 0, self, "tau", "> 0")
         from jaxplatoon.car_following import MODELS
 
-        _require(self.model in MODELS, self, "model", f"one of {tuple(MODELS)}")
-        _require(
+        require(self.model in MODELS, self, "model", f"one of {tuple(MODELS)}")
+        require(
             not self.heterogeneous or MODELS[self.model].sample is not None,
             self,
             "heterogeneous",
             f"False for model {self.model!r} (it has no heterogeneity ranges)",
         )
-        _require(self.v_max_head >= self.v_star, self, "v_max_head", f">= v_star = {self.v_star}")
-        _require(self.head_noise_std >= 0, self, "head_noise_std", ">= 0")
-        _require(self.init_noise >= 0, self, "init_noise", ">= 0")
-        _require(self.v_star <= self.ovm.v_max, self, "v_star", f"<= ovm.v_max = {self.ovm.v_max}")
+        require(self.v_max_head >= self.v_star, self, "v_max_head", f">= v_star = {self.v_star}")
+        require(self.head_noise_std >= 0, self, "head_noise_std", ">= 0")
+        require(self.init_noise >= 0, self, "init_noise", ">= 0")
+        require(self.v_star <= self.ovm.v_max, self, "v_star", f"<= ovm.v_max = {self.ovm.v_max}")
 
     def replace(self, **changes) -> PlatoonConfig:
         """A copy with ``changes`` applied (and validated)."""

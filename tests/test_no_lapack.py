@@ -4,10 +4,10 @@ Batched LAPACK custom calls (QR, LU, Cholesky, triangular solves) inside a jitte
 deadlock XLA's CPU thread pool on a 2-core machine: both pool threads wait inside the call
 for sub-tasks that only they could run. The project's matrices are tiny and written in
 closed form, so its graphs must hold none. This test lowers every graph a user runs
-(vmapped init, update, evaluation rollouts, SI evaluation) for every controller, estimator,
-shared or per-platoon drivers and QP method, and names the offending op when it finds one.
-It is structural: it looks at the lowered program, so it cannot be flaky. The stress test
-below runs the real thing in a subprocess with a timeout.
+(vmapped init, update, evaluation rollouts, SI evaluation) along every code path (every
+estimator, controller, driver population and QP method), and names the offending op when
+it finds one. It is structural: it looks at the lowered program, so it cannot be flaky.
+The stress test below runs the real thing in a subprocess with a timeout.
 """
 
 import itertools
@@ -22,7 +22,7 @@ import pytest
 
 import jaxplatoon as jp
 from jaxplatoon import si
-from jaxplatoon.ppo import LEARNING_CONTROLLERS, TrainConfig, make_trainer, networks, trained_policy
+from jaxplatoon.ppo import TrainConfig, make_trainer, networks, trained_policy
 from jaxplatoon.si import evaluate, rls
 from jaxplatoon.testing import lapack_calls
 
@@ -53,10 +53,16 @@ def _assert_clean(graphs):
     assert not found, f"LAPACK custom calls in traced graphs: {found}"
 
 
-CASES = [
-    (c, e, h, "exact")
-    for c, e, h in itertools.product(LEARNING_CONTROLLERS, si.ESTIMATORS, (False, True))
-] + [("safe_rl_si", "", False, "ipm")]  # the IPM filter is one code path for every estimator
+# Every code path, without the full product: the controllers differ only in the safety
+# layer (on or off) and their default estimator, while the estimator's code is the same
+# under every controller. So: every estimator, shared and per-platoon, under safe_rl_si
+# (safety layer and SI both live), each other controller with its own estimator, and the
+# IPM (the filter's one code path for every estimator) once per driver population.
+CASES = (
+    [("safe_rl_si", e, h, "exact") for e, h in itertools.product(si.ESTIMATORS, (False, True))]
+    + [(c, "", h, "exact") for c, h in itertools.product(("ppo", "safe_rl"), (False, True))]
+    + [("safe_rl_si", "", h, "ipm") for h in (False, True)]
+)
 
 
 @pytest.mark.parametrize("controller,estimator,heterogeneous,qp", CASES)
@@ -114,13 +120,19 @@ def test_si_evaluation_graphs_have_no_lapack_call(kind, per_platoon):
 
 
 def test_the_qpax_comparison_path_is_the_documented_exception():
-    """qpax factorises its KKT system with LAPACK; the README and ``--qp`` help say so."""
+    """qpax factorises its KKT system with LAPACK; the README and ``--qp`` help say so.
+    This keeps that warning true (and the detector honest: it finds real calls)."""
     calls = [
         c
         for _, g in _trainer_graphs(_config("safe_rl", "", False, "qpax"))
         for c in lapack_calls(g)
     ]
-    assert calls and all("potrf" in c or "trsm" in c for c in calls), calls
+    # qpax's own factorisations (Cholesky, LU, triangular solves) and nothing else
+    assert calls and {c.split()[0] for c in calls} <= {
+        "lapack_spotrf_ffi",
+        "lapack_sgetrf_ffi",
+        "lapack_strsm_ffi",
+    }, calls
 
 
 def test_lapack_calls_names_the_offending_op():

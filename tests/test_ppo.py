@@ -268,17 +268,6 @@ def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path):
     assert r.returncode == 0 and "--preset" in r.stdout and "run directory" in r.stdout
 
 
-def test_cli_watchdog_dumps_the_stacks_of_a_running_command(tmp_path):
-    r = subprocess.run(
-        [sys.executable, "-m", "jaxplatoon", "--watchdog", "2", "evaluate"],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "most recent call first" in r.stderr and "File " in r.stderr
-
-
 def test_a_short_training_run_through_the_qpax_layer():
     """``--qp qpax`` (implicit backend) trains: finite, ratio 1 before the first step."""
     cfg = SMALL.replace(qp_method="qpax", total_timesteps=16 * 64 * 2, updates_per_chunk=1)
@@ -342,7 +331,15 @@ def test_the_end_of_a_run_through_the_cli(tmp_path):
     again = run("train", *tiny)
     assert "is complete" in again and "# Evaluation" in again
     assert run("evaluate", "--run-dir", "run").count("| safe_rl |") == 5
-    assert run("evaluate", "--controller", "zero").count("| zero |") == 5
+    # the watchdog dumps every thread's stack while a command runs, and the command completes
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxplatoon", "--watchdog", "2", "evaluate", "--controller", "zero"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0 and r.stdout.count("| zero |") == 5, r.stderr[-2000:]
+    assert "most recent call first" in r.stderr and "File " in r.stderr
     out = run("si-eval", "--steps", "30", "--platoons", "2", "--out", "si")
     rows = json.loads((tmp_path / "si" / "si_mse.json").read_text())
     assert len(rows) == 6 and all(r["mse_vehicle_4"] >= 0 for r in rows)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.config import PlatoonConfig, require
 from jaxplatoon.controllers import LEARNING_CONTROLLERS
 from jaxplatoon.safety import FILTER_METHODS
 from jaxplatoon.si import ESTIMATORS
@@ -42,10 +42,7 @@ class TrainConfig:
 
     def __post_init__(self):
         def need(ok, name, allowed):
-            if not ok:
-                raise ValueError(
-                    f"TrainConfig.{name} must be {allowed}, got {getattr(self, name)!r}"
-                )
+            require(ok, self, name, allowed)
 
         need(
             self.controller in LEARNING_CONTROLLERS, "controller", f"one of {LEARNING_CONTROLLERS}"

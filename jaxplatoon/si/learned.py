@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from jaxplatoon.config import require
 from jaxplatoon.si.base import Estimator, model_estimator
 from jaxplatoon.si.nominal import physics
 from jaxplatoon.si.replay import Replay, replay_add, replay_init, replay_sample
@@ -41,14 +42,15 @@ class LearnedSIConfig:
     def __post_init__(self):
         for name in ("batch", "buffer", "update_every"):
             v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"LearnedSIConfig.{name} must be an integer >= 1, got {v!r}")
-        if not self.lr > 0:
-            raise ValueError(f"LearnedSIConfig.lr must be > 0, got {self.lr!r}")
-        if not self.bias_l2 >= 0:
-            raise ValueError(f"LearnedSIConfig.bias_l2 must be >= 0, got {self.bias_l2!r}")
-        if not all(isinstance(h, int) and h >= 1 for h in self.hidden):
-            raise ValueError(f"LearnedSIConfig.hidden must be positive integers, got {self.hidden}")
+            require(isinstance(v, int) and v >= 1, self, name, "an integer >= 1")
+        require(self.lr > 0, self, "lr", "> 0")
+        require(self.bias_l2 >= 0, self, "bias_l2", ">= 0")
+        require(
+            all(isinstance(h, int) and h >= 1 for h in self.hidden),
+            self,
+            "hidden",
+            "positive integers",
+        )
 
 
 class BiasMLP(nn.Module):

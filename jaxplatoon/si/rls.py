@@ -19,6 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxplatoon.config import require
 from jaxplatoon.si.base import Estimator, model_estimator
 
 
@@ -32,12 +33,9 @@ class RLSConfig:
     p_max: float = 1e4
 
     def __post_init__(self):
-        if not 0 < self.forgetting <= 1:
-            raise ValueError(f"RLSConfig.forgetting must be in (0, 1], got {self.forgetting!r}")
-        if not self.p0 > 0:
-            raise ValueError(f"RLSConfig.p0 must be > 0, got {self.p0!r}")
-        if not self.p_max > self.p0 * 3:
-            raise ValueError(f"RLSConfig.p_max must be > 3 p0, got {self.p_max!r}")
+        require(0 < self.forgetting <= 1, self, "forgetting", "in (0, 1]")
+        require(self.p0 > 0, self, "p0", "> 0")
+        require(self.p_max > self.p0 * 3, self, "p_max", "> 3 p0")
 
 
 class RLSState(NamedTuple):
