@@ -104,6 +104,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--platoons", type=int, default=64, help="platoons trained at once")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", default="benchmarks/results", help="folder for si_mse.json/.md")
+    s.add_argument(
+        "--drivers",
+        nargs="+",
+        choices=("identical", "heterogeneous", "idm"),
+        default=("identical", "heterogeneous", "idm"),
+        help="driver populations (rows of the table): identical OVM (the paper's), "
+        "heterogeneous OVM, IDM; default all",
+    )
     return p
 
 
@@ -207,7 +215,13 @@ def _si_eval(args) -> int:
 
     if args.steps < 1 or args.platoons < 1:
         return _error("--steps and --platoons must be >= 1")
-    rows = mse_table(jax.random.key(args.seed), steps=args.steps, num_platoons=args.platoons)
+    names = {"identical": "identical OVM", "heterogeneous": "heterogeneous OVM", "idm": "IDM"}
+    rows = mse_table(
+        jax.random.key(args.seed),
+        steps=args.steps,
+        num_platoons=args.platoons,
+        drivers=tuple(names[d] for d in args.drivers),
+    )
     cols = [
         "drivers",
         "estimator",

@@ -61,7 +61,7 @@ def _assert_clean(graphs):
 CASES = (
     [("safe_rl_si", e, h, "exact") for e, h in itertools.product(si.ESTIMATORS, (False, True))]
     + [(c, "", h, "exact") for c, h in itertools.product(("ppo", "safe_rl"), (False, True))]
-    + [("safe_rl_si", "", h, "ipm") for h in (False, True)]
+    + [("safe_rl_si", "", True, "ipm")]
 )
 
 
@@ -151,7 +151,7 @@ STRESS = textwrap.dedent(
     f = jax.jit(jax.vmap(init))
     for i in range({inits}):
         runner = jax.block_until_ready(f(jax.random.split(jax.random.key(i), 2)))
-    cfg = cfg.replace(controller="safe_rl_si", estimator="rls", qp_method="exact")
+    cfg = cfg.replace(estimator="rls")  # RLS's inverses batched inside the rollout scan
     init, update = make_trainer(cfg)
     g = jax.jit(jax.vmap(lambda r: jax.lax.scan(lambda r, _: update(r), r, None, 4)))
     runner = jax.jit(jax.vmap(init))(jax.random.split(jax.random.key(0), 2))

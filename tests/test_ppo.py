@@ -34,7 +34,7 @@ def _leaves_equal(a, b):
     )
 
 
-@pytest.mark.parametrize("qp", ["ipm", "exact"])
+@pytest.mark.parametrize("qp", ["exact"])  # the IPM: in the vmapped safe_rl_si test below
 def test_ppo_ratio_is_one_before_the_first_update(qp):
     init, update = make_trainer(SMALL.replace(qp_method=qp))
     _, m = jax.jit(update)(jax.jit(init)(jax.random.key(0)))
@@ -151,6 +151,8 @@ def test_vmapped_safe_rl_si_seeds_do_not_interact():
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(ma["mean_step_reward"][1], mb["mean_step_reward"][0], rtol=1e-5)
     assert not np.allclose(np.asarray(ra.agent["log_std"])[0], np.asarray(rb.agent["log_std"])[1])
+    # through the IPM layer too, the stored log-prob is what the update recomputes
+    assert float(np.max(np.asarray(ma["ratio_first_max_dev"])[:, 0])) <= 1e-5
 
 
 def test_resume_equals_uninterrupted(tmp_path):
@@ -340,7 +342,8 @@ def test_the_end_of_a_run_through_the_cli(tmp_path):
     )
     assert r.returncode == 0 and r.stdout.count("| zero |") == 5, r.stderr[-2000:]
     assert "most recent call first" in r.stderr and "File " in r.stderr
-    out = run("si-eval", "--steps", "30", "--platoons", "2", "--out", "si")
+    out = run("si-eval", "--steps", "30", "--platoons", "2", "--out", "si", "--drivers", "idm")
     rows = json.loads((tmp_path / "si" / "si_mse.json").read_text())
-    assert len(rows) == 6 and all(r["mse_vehicle_4"] >= 0 for r in rows)
+    assert [r["estimator"] for r in rows] == ["learned", "rls"]
+    assert all(r["drivers"] == "IDM" and r["mse_vehicle_4"] >= 0 for r in rows)
     assert (tmp_path / "si" / "si_mse.md").read_text().count("|") > 20

@@ -97,13 +97,24 @@ def prediction_mse(
 PAPER_MSE_VEHICLE_4 = {"learned": 0.0019, "rls": 0.0024}
 
 
-def mse_table(key, *, steps: int = 5000, num_platoons: int = 64, eval_platoons: int = 64):
+DRIVER_POPULATIONS = ("identical OVM", "heterogeneous OVM", "IDM")
+
+
+def mse_table(
+    key,
+    *,
+    steps: int = 5000,
+    num_platoons: int = 64,
+    eval_platoons: int = 64,
+    drivers: tuple[str, ...] = DRIVER_POPULATIONS,
+):
     """Acceleration-prediction MSE of learned SI and RLS under three driver populations.
 
-    Rows: identical OVM drivers (the paper's setting, shared models), heterogeneous OVM
-    drivers (one model per platoon), IDM drivers (shared). Each estimator is trained
-    online for ``steps`` steps of ``num_platoons`` platoons of the training scenario with
-    the default (paper) hyperparameters, then scored on held-out 200-step rollouts.
+    Rows, for each population in ``drivers``: identical OVM drivers (the paper's setting,
+    shared models), heterogeneous OVM drivers (one model per platoon), IDM drivers
+    (shared). Each estimator is trained online for ``steps`` steps of ``num_platoons``
+    platoons of the training scenario with the default (paper) hyperparameters, then
+    scored on held-out 200-step rollouts.
     Per-platoon models see one transition per step, so they use a smaller buffer (2,000)
     and minibatch (64); that also bounds their cost.
     """
@@ -122,7 +133,12 @@ def mse_table(key, *, steps: int = 5000, num_platoons: int = 64, eval_platoons: 
         "IDM": (PlatoonConfig(model="idm"), make_params(PlatoonConfig(model="idm")), False),
     }
     rows = []
+    unknown = sorted(set(drivers) - set(populations))
+    if unknown:
+        raise ValueError(f"drivers must be among {DRIVER_POPULATIONS}, got {unknown[0]!r}")
     for name, (pc, params, per_platoon) in populations.items():
+        if name not in drivers:
+            continue
         n_eval = num_platoons if per_platoon else eval_platoons
         for kind in ("learned", "rls"):
             k_train, k_eval = jax.random.split(jax.random.fold_in(key, len(rows)))
