@@ -92,6 +92,13 @@ class CBFTerms(NamedTuple):
     a_max: jax.Array
 
 
+def cbf_values(s, v, cav: int, tau):
+    """The CBF candidates at one state: ``(h_c, h_followers (n_f,))`` in m, with
+    ``h_c = s_c - tau v_c`` and ``h_j = s_j - s_c - tau (v_j - v_c)``."""
+    c = cav
+    return s[c] - tau * v[c], s[c + 1 :] - s[c] - tau * (v[c + 1 :] - v[c])
+
+
 def cbf_terms(
     s, v, f_hat, k: CBFGains, cav: int, tau, a_min, a_max, followers: bool = True
 ) -> CBFTerms:
@@ -106,9 +113,8 @@ def cbf_terms(
     if not followers:
         s, v, f_hat = s[: c + 1], v[: c + 1], f_hat[: c + 1]
         k = k.replace(k_followers=k.k_followers[:0])
-    h_cav = s[c] - tau * v[c]
+    h_cav, h_f = cbf_values(s, v, c, tau)
     lf_cav = v[c - 1] - v[c]
-    h_f = s[c + 1 :] - s[c] - tau * (v[c + 1 :] - v[c])
     lf_f = v[c:-1] - v[c + 1 :] - v[c - 1] + v[c] - tau * f_hat[c + 1 :]
     ub_cbf = (lf_cav + k.k_cav * h_cav) / tau
     ub_feas = f_hat[c - 1] + k.k_feas * (v[c - 1] - v[c] - tau * a_min)

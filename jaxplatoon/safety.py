@@ -122,12 +122,12 @@ def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None):
     del theta_cbf, f_hat, method
     u = jnp.asarray(u, jnp.result_type(state.s.dtype, jnp.float32)).reshape(())
     u_exec = jnp.clip(u, params.a_min, params.a_max)
-    c, nf = params.cav, params.n - 1 - params.cav
-    h_f = state.s[c + 1 :] - state.s[c] - params.tau * (state.v[c + 1 :] - state.v[c])
+    nf = params.n - 1 - params.cav
+    h_cav, h_f = cbf.cbf_values(state.s, state.v, params.cav, params.tau)
     info = SafetyInfo(
         u_safe=u_exec - u,
         slack=jnp.zeros((nf,), u.dtype),
-        h_cav=state.s[c] - params.tau * state.v[c],
+        h_cav=h_cav,
         h_followers=h_f,
         margins=jnp.zeros((nf + 4,), u.dtype),
         infeasible=jnp.bool_(False),

@@ -127,7 +127,7 @@ def load_run(run_dir, report=print):
     if ckpts is None or not ckpts.steps():
         raise ValueError(f"{run_dir} has no checkpoint yet")
     init, _ = make_trainer(config)
-    step, runner = ckpts.restore_newest(jax.jit(init)(jax.random.key(seed)), report)
+    _, runner = ckpts.restore_newest(jax.jit(init)(jax.random.key(seed)), report)
     if runner is None:
         raise ValueError(f"{run_dir}: no checkpoint restores")
     return config, runner
