@@ -6,6 +6,7 @@ Bad options give a one-line message on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -40,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--watchdog",
         type=float,
         metavar="SECONDS",
-        help="dump every thread's Python stack to stderr each SECONDS (faulthandler), "
+        help="dump every thread's Python stack to stderr each SECONDS, "
         "to see where a run that seems stuck is waiting",
     )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -249,20 +250,45 @@ def _si_eval(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.watchdog is not None:
-        if not args.watchdog > 0:
-            return _error(f"--watchdog must be > 0 seconds, got {args.watchdog}")
+class _Watchdog:
+    """Dump every thread's Python stack to stderr each ``seconds`` while a command runs.
+
+    A Python daemon thread calls ``faulthandler.dump_traceback`` holding the GIL, so no
+    other thread's frames change under it. ``faulthandler.dump_traceback_later`` reads them
+    from a C thread without the GIL and can crash a busy process (it segfaulted here while
+    XLA compiled). A stalled run waits in XLA with the GIL released, so this thread runs.
+    """
+
+    def __init__(self, seconds: float):
+        import threading
+
+        self._seconds, self._stop = seconds, threading.Event()
+        self._thread = threading.Thread(target=self._run, name="jaxplatoon-watchdog", daemon=True)
+
+    def _run(self):
         import faulthandler
 
-        faulthandler.dump_traceback_later(args.watchdog, repeat=True, file=sys.stderr)
-    try:
+        while not self._stop.wait(self._seconds):
+            print(f"jaxplatoon watchdog: stacks after {self._seconds:g} s", file=sys.stderr)
+            faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()  # never fire during shutdown
+        self._thread.join()
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.watchdog is not None and not args.watchdog > 0:
+        return _error(f"--watchdog must be > 0 seconds, got {args.watchdog}")
+    watchdog = _Watchdog(args.watchdog) if args.watchdog is not None else contextlib.nullcontext()
+    with watchdog:
         if args.command == "train":
             return _train(args)
         if args.command == "evaluate":
             return _evaluate(args)
         return _si_eval(args)
-    finally:
-        if args.watchdog is not None:
-            faulthandler.cancel_dump_traceback_later()  # never fire during shutdown
