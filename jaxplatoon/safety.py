@@ -104,6 +104,17 @@ def safety_filter(
     return u, info
 
 
+def init_theta(n_followers: int, dt=0.1) -> cbf.CBFParams:
+    """The layer's trainable theta_cbf at the paper's initial gains {1, ..., 1, 10}."""
+    return cbf.init_cbf_params(n_followers, dt)
+
+
+def gain_summary(theta_cbf: cbf.CBFParams, dt) -> dict:
+    """The CAV and feasibility gains theta_cbf stands for, as scalars to log."""
+    k = cbf.gains(theta_cbf, dt)
+    return {"k_cav": k.k_cav, "k_feas": k.k_feas}
+
+
 def safe_action(theta_cbf: cbf.CBFParams, u, state, f_hat, params, method: str = "ipm", **options):
     """An action through the safety layer: ``(u_executed, SafetyInfo)``.
 
@@ -182,7 +193,7 @@ def safe_policy(
         u_rl, extras = base_policy(key, obs, state, params)
         theta = theta_cbf
         if theta is None:
-            theta = cbf.init_cbf_params(params.n - 1 - params.cav, params.dt)
+            theta = init_theta(params.n - 1 - params.cav, params.dt)
         f_hat = predict(si_state, state, params)
         u, info = safe_action(theta, u_rl, state, f_hat, params, method, followers=followers)
         return u, dict(

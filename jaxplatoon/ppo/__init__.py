@@ -11,6 +11,7 @@ from jaxplatoon.ppo.config import PRESETS, TrainConfig
 from jaxplatoon.ppo.losses import gae, ppo_loss
 from jaxplatoon.ppo.networks import Actor, Critic
 from jaxplatoon.ppo.train import (
+    Components,
     RunnerState,
     Transition,
     components,
@@ -29,6 +30,7 @@ __all__ = [
     "RunnerState",
     "TrainConfig",
     "Transition",
+    "Components",
     "components",
     "gae",
     "make_train",

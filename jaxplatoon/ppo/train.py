@@ -19,6 +19,8 @@ the same scan). ``car_following`` has nothing to train.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from typing import NamedTuple
 
 import distrax
@@ -26,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxplatoon import cbf, env, safety, si
+from jaxplatoon import env, safety, si
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.losses import gae, ppo_loss
 from jaxplatoon.ppo.networks import Actor, Critic
@@ -67,7 +69,50 @@ class RunnerState(NamedTuple):
     update: jax.Array  # int32 updates done
 
 
-def _env_params(config: TrainConfig, key):
+class Components(NamedTuple):
+    """The choices a :class:`TrainConfig` makes, made once (static: closed over, never traced).
+
+    ``safe_action`` is :func:`jaxplatoon.safety.make_safe_action`'s choice (the safety layer
+    with its QP method, or the identity filter for PPO without one), ``estimator`` the
+    :class:`jaxplatoon.si.Estimator` of the config's SI kind, ``tx`` the optimiser.
+    """
+
+    config: TrainConfig
+    safe_action: Callable
+    estimator: si.Estimator
+    tx: optax.GradientTransformation
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """Adam with global-norm clipping; the learning rate anneals linearly per update."""
+    n_sgd = config.update_epochs * config.num_minibatches
+
+    def schedule(count):
+        frac = 1.0 - (count // n_sgd) / config.num_updates
+        return config.lr * frac
+
+    return optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm),
+        optax.adam(learning_rate=schedule if config.anneal_lr else config.lr, eps=1e-5),
+    )
+
+
+def components(config: TrainConfig) -> Components:
+    """The safety layer, the estimator and the optimiser a config asks for."""
+    method = None if config.controller == "ppo" else config.qp_method
+    pc = config.platoon
+    estimator = si.make(
+        config.estimator_kind, pc, per_platoon=pc.heterogeneous, learned_cfg=config.learned_si
+    )
+    return Components(config, safety.make_safe_action(method), estimator, make_optimizer(config))
+
+
+def _platoon_axis(c: Components):
+    """vmap axis of EnvParams: 0 with heterogeneous drivers (one draw per platoon)."""
+    return 0 if c.config.platoon.heterogeneous else None
+
+
+def make_env_params(config: TrainConfig, key) -> env.EnvParams:
     """EnvParams; with heterogeneous drivers one draw per platoon (leading axis)."""
     pc = config.platoon
     if pc.heterogeneous:
@@ -89,46 +134,199 @@ def policy_mean(agent, obs, s, v, f_hat, env_params, safe_action):
     return mu, mu_s
 
 
-def components(config: TrainConfig):
-    """The choices a config makes, made once: ``(safe_action, estimator)``."""
-    method = None if config.controller == "ppo" else config.qp_method
-    pc = config.platoon
-    estimator = si.make(
-        config.estimator_kind, pc, per_platoon=pc.heterogeneous, learned_cfg=config.learned_si
-    )
-    return safety.make_safe_action(method), estimator
-
-
 def trained_policy(runner, config: TrainConfig):
     """The trained controller for :func:`jaxplatoon.simulate`: the mean action through the
     safety layer (for the safe controllers) with the final identification state."""
     agent = jax.lax.stop_gradient(runner.agent)
-    safe_action, estimator = components(config)
+    c = components(config)
     si_state = runner.si_state
-    if estimator.platoon_axis is not None and si_state is not None:
+    if c.estimator.platoon_axis is not None and si_state is not None:
         si_state = jax.tree.map(lambda x: x[0], si_state)  # platoon 0's drivers' models
 
     def policy(key, obs, state, env_params):
         del key
-        f_hat = estimator.predict(si_state, state, env_params)
-        mu, mu_s = policy_mean(agent, obs, state.s, state.v, f_hat, env_params, safe_action)
-        u, info = safe_action(agent["cbf"], mu_s, state, f_hat, env_params)
+        f_hat = c.estimator.predict(si_state, state, env_params)
+        mu, mu_s = policy_mean(agent, obs, state.s, state.v, f_hat, env_params, c.safe_action)
+        u, info = c.safe_action(agent["cbf"], mu_s, state, f_hat, env_params)
         return u, {"infeasible": info.infeasible, "u_safe": u - mu, "h_cav": info.h_cav}
 
     return policy
 
 
-def make_train(config: TrainConfig):
-    """A pure ``train(key) -> (RunnerState, metrics)``: :func:`make_trainer`'s update scanned
-    ``num_updates`` times. ``jax.jit(jax.vmap(train))(keys)`` trains several seeds."""
-    init, update = make_trainer(config)
+def init_runner(c: Components, key) -> RunnerState:
+    """Fresh networks at the paper's initial CBF gains, reset platoons, a fresh estimator."""
+    config, pc, B = c.config, c.config.platoon, c.config.num_envs
+    k_env, k_actor, k_critic, k_si, k_reset, key = jax.random.split(key, 6)
+    env_params = make_env_params(config, k_env)
+    dummy = jnp.zeros((2 * pc.n - 1,))
+    agent = {
+        "actor": Actor().init(k_actor, dummy, -5.0, 5.0),
+        "critic": Critic().init(k_critic, dummy),
+        "log_std": jnp.float32(config.init_log_std),
+        "cbf": safety.init_theta(pc.n - 1 - pc.cav, pc.dt),
+    }
+    obs, env_state = jax.vmap(env.reset, in_axes=(0, _platoon_axis(c)))(
+        jax.random.split(k_reset, B), env_params
+    )
+    return RunnerState(
+        agent=agent,
+        opt_state=c.tx.init(agent),
+        env_params=env_params,
+        env_state=env_state,
+        obs=obs,
+        si_state=c.estimator.init(k_si, B),
+        key=key,
+        ep_return=jnp.zeros((B,)),
+        update=jnp.int32(0),
+    )
 
-    def train(key):
-        runner = init(key)
-        runner, metrics = jax.lax.scan(lambda r, _: update(r), runner, None, config.num_updates)
-        return runner, metrics
 
-    return train
+def env_step(c: Components, runner: RunnerState, key) -> tuple[RunnerState, Transition]:
+    """One step of every platoon: act through the layer, step, identify online, store."""
+    config, B, p_axis = c.config, c.config.num_envs, _platoon_axis(c)
+    agent, env_params = runner.agent, runner.env_params
+    k_act, k_env, k_si = jax.random.split(key, 3)
+    sigma = jnp.exp(agent["log_std"])
+    frozen = jax.lax.stop_gradient(agent)
+
+    def act(k, obs, state, ep, models):
+        f_hat = c.estimator.predict(models, state, ep)
+        _, mu_s = policy_mean(frozen, obs, state.s, state.v, f_hat, ep, c.safe_action)
+        a = mu_s + sigma * jax.random.normal(k, ())
+        logp = distrax.Normal(mu_s, sigma).log_prob(a)
+        u, info = c.safe_action(frozen["cbf"], a, state, f_hat, ep)  # executed: a second pass
+        value = Critic().apply(agent["critic"], obs)
+        return f_hat, a, logp, u, info.infeasible, u - a, info.h_cav, value
+
+    f_hat, a, logp, u, infeasible, u_safe, h_c, value = jax.vmap(
+        act, in_axes=(0, 0, 0, p_axis, c.estimator.platoon_axis)
+    )(jax.random.split(k_act, B), runner.obs, runner.env_state, env_params, runner.si_state)
+    obs, nxt, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, p_axis))(
+        jax.random.split(k_env, B), runner.env_state, u, env_params
+    )
+    next_value = Critic().apply(agent["critic"], info["final_obs"])
+    # online identification from the observed transition (collisions excluded)
+    st0 = runner.env_state
+    x, y = jax.vmap(
+        lambda s, v, acc, ep: si.transitions(s, v, v + ep.dt * acc, ep),
+        in_axes=(0, 0, 0, p_axis),
+    )(st0.s, st0.v, info["accel"], env_params)
+    si_state, _ = c.estimator.observe(k_si, runner.si_state, x, y, ~term)
+    ep_return = runner.ep_return + reward
+    done = term | trunc
+    tr = Transition(
+        obs=runner.obs,
+        s=st0.s,
+        v=st0.v,
+        f_hat=f_hat,
+        action=a,
+        logp=logp,
+        value=value,
+        next_value=next_value,
+        reward=reward * config.reward_scale,
+        raw_reward=reward,
+        terminated=term,
+        truncated=trunc,
+        infeasible=infeasible,
+        u_safe=u_safe,
+        h_cav=h_c,
+        episode_return=jnp.where(done, ep_return, 0.0),
+    )
+    runner = runner._replace(
+        env_state=nxt, obs=obs, si_state=si_state, ep_return=jnp.where(done, 0.0, ep_return)
+    )
+    return runner, tr
+
+
+def loss_fn(c: Components, agent, mb: Transition, adv, targets, env_params_mb):
+    """The PPO loss of one minibatch, its mean actions recomputed through the layer."""
+
+    def one(obs, s, v, f_hat, ep):
+        return policy_mean(agent, obs, s, v, f_hat, ep, c.safe_action)[1]
+
+    mu_s = jax.vmap(one, in_axes=(0, 0, 0, 0, _platoon_axis(c)))(
+        mb.obs, mb.s, mb.v, mb.f_hat, env_params_mb
+    )
+    value = Critic().apply(agent["critic"], mb.obs)
+    return ppo_loss(mu_s, jnp.exp(agent["log_std"]), value, mb, adv, targets, c.config)
+
+
+def sgd_epochs(c: Components, agent, opt_state, data, env_params, key):
+    """``update_epochs`` shuffled passes of minibatch steps over the flattened rollout.
+
+    ``data`` is ``(traj, adv, targets)`` flattened to (T*B, ...); per-platoon EnvParams
+    follow each sample's platoon index. Returns ``(agent, opt_state, aux)`` with aux of
+    shape (epochs, minibatches).
+    """
+    config = c.config
+    n = config.num_envs * config.num_steps
+    env_idx = jnp.tile(jnp.arange(config.num_envs), config.num_steps)
+
+    def split(x):
+        return x.reshape((config.num_minibatches, -1, *x.shape[1:]))
+
+    def minibatch(carry, inp):
+        agent, opt_state = carry
+        (tr, a, tg), ix = inp
+        ep_mb = (
+            env_params if _platoon_axis(c) is None else jax.tree.map(lambda x: x[ix], env_params)
+        )
+        (_, aux), grads = jax.value_and_grad(partial(loss_fn, c), has_aux=True)(
+            agent, tr, a, tg, ep_mb
+        )
+        updates, opt_state = c.tx.update(grads, opt_state, agent)
+        agent = optax.apply_updates(agent, updates)
+        aux["grad_norm"] = optax.tree.norm(grads)
+        return (agent, opt_state), aux
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, n)
+        mbs = jax.tree.map(lambda x: split(x[perm]), data)
+        return jax.lax.scan(minibatch, carry, (mbs, split(env_idx[perm])))
+
+    (agent, opt_state), aux = jax.lax.scan(
+        epoch, (agent, opt_state), jax.random.split(key, config.update_epochs)
+    )
+    return agent, opt_state, aux
+
+
+def update_metrics(c: Components, runner: RunnerState, traj: Transition, aux, agent) -> dict:
+    """The per-update scalars the run logs (returns over the episodes finished in it)."""
+    T, B = c.config.num_steps, c.config.num_envs
+    done = traj.terminated | traj.truncated
+    n_done = jnp.sum(done)
+    return {
+        "update": runner.update + 1,
+        "env_steps": (runner.update + 1) * T * B,
+        "episodes": n_done,
+        "mean_return": jnp.sum(traj.episode_return) / jnp.maximum(n_done, 1),
+        "mean_step_reward": jnp.mean(traj.raw_reward),
+        "collisions": jnp.sum(traj.terminated),
+        "infeasible": jnp.sum(traj.infeasible),
+        "min_h_cav": jnp.min(traj.h_cav),
+        "mean_abs_u_safe": jnp.mean(jnp.abs(traj.u_safe)),
+        "log_std": agent["log_std"],
+        **safety.gain_summary(agent["cbf"], c.config.platoon.dt),
+        **{k: v.mean() for k, v in aux.items()},
+        "ratio_first_max_dev": aux["ratio_max_dev"][0, 0],
+    }
+
+
+def update(c: Components, runner: RunnerState) -> tuple[RunnerState, dict]:
+    """One PPO update: a rollout of ``num_steps``, GAE, then :func:`sgd_epochs`."""
+    T, B = c.config.num_steps, c.config.num_envs
+    key, k_roll, k_perm = jax.random.split(runner.key, 3)
+    runner, traj = jax.lax.scan(
+        partial(env_step, c), runner, jax.random.split(k_roll, T)
+    )  # traj fields: (T, B, ...)
+    adv, targets = gae(traj, c.config.gamma, c.config.gae_lambda)
+    data = jax.tree.map(lambda x: x.reshape((T * B, *x.shape[2:])), (traj, adv, targets))
+    agent, opt_state, aux = sgd_epochs(
+        c, runner.agent, runner.opt_state, data, runner.env_params, k_perm
+    )
+    metrics = update_metrics(c, runner, traj, aux, agent)
+    runner = runner._replace(agent=agent, opt_state=opt_state, key=key, update=runner.update + 1)
+    return runner, metrics
 
 
 def make_trainer(config: TrainConfig):
@@ -137,186 +335,17 @@ def make_trainer(config: TrainConfig):
     ``update`` is one PPO update (rollout, GAE, epochs of minibatch steps); ``train`` of
     :func:`make_train` scans it ``num_updates`` times. Both are pure.
     """
-    pc = config.platoon
-    B, T = config.num_envs, config.num_steps
-    safe_action, estimator = components(config)
-    per_platoon = pc.heterogeneous
-    p_axis = 0 if per_platoon else None
-    m_axis = estimator.platoon_axis
-    n_followers = pc.n - 1 - pc.cav
-    obs_dim = 2 * pc.n - 1
-    num_updates = config.num_updates
-    n_sgd = config.update_epochs * config.num_minibatches
+    c = components(config)
+    return partial(init_runner, c), partial(update, c)
 
-    def schedule(count):
-        frac = 1.0 - (count // n_sgd) / num_updates
-        return config.lr * frac
 
-    tx = optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm),
-        optax.adam(learning_rate=schedule if config.anneal_lr else config.lr, eps=1e-5),
-    )
+def make_train(config: TrainConfig):
+    """A pure ``train(key) -> (RunnerState, metrics)``: :func:`make_trainer`'s update scanned
+    ``num_updates`` times. ``jax.jit(jax.vmap(train))(keys)`` trains several seeds."""
+    init, step = make_trainer(config)
 
-    def init(key):
-        k_env, k_actor, k_critic, k_si, k_reset, key = jax.random.split(key, 6)
-        env_params = _env_params(config, k_env)
-        dummy = jnp.zeros((obs_dim,))
-        agent = {
-            "actor": Actor().init(k_actor, dummy, -5.0, 5.0),
-            "critic": Critic().init(k_critic, dummy),
-            "log_std": jnp.float32(config.init_log_std),
-            "cbf": cbf.init_cbf_params(n_followers, pc.dt),
-        }
-        obs, env_state = jax.vmap(env.reset, in_axes=(0, p_axis))(
-            jax.random.split(k_reset, B), env_params
-        )
-        si_state = estimator.init(k_si, B)
-        return RunnerState(
-            agent=agent,
-            opt_state=tx.init(agent),
-            env_params=env_params,
-            env_state=env_state,
-            obs=obs,
-            si_state=si_state,
-            key=key,
-            ep_return=jnp.zeros((B,)),
-            update=jnp.int32(0),
-        )
+    def train(key):
+        runner = init(key)
+        return jax.lax.scan(lambda r, _: step(r), runner, None, config.num_updates)
 
-    def env_step(runner: RunnerState, key, env_params):
-        agent = runner.agent
-        k_act, k_env, k_si = jax.random.split(key, 3)
-        sigma = jnp.exp(agent["log_std"])
-
-        frozen = jax.lax.stop_gradient(agent)
-
-        def act(k, obs, state, ep, models):
-            f_hat = estimator.predict(models, state, ep)
-            _, mu_s = policy_mean(frozen, obs, state.s, state.v, f_hat, ep, safe_action)
-            a = mu_s + sigma * jax.random.normal(k, ())
-            logp = distrax.Normal(mu_s, sigma).log_prob(a)
-            u, info = safe_action(frozen["cbf"], a, state, f_hat, ep)  # executed: a second pass
-            value = Critic().apply(agent["critic"], obs)
-            return f_hat, a, logp, u, info.infeasible, u - a, info.h_cav, value
-
-        f_hat, a, logp, u, infeasible, u_safe, h_c, value = jax.vmap(
-            act, in_axes=(0, 0, 0, p_axis, m_axis)
-        )(
-            jax.random.split(k_act, B),
-            runner.obs,
-            runner.env_state,
-            env_params,
-            runner.si_state,
-        )
-        obs, nxt, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, p_axis))(
-            jax.random.split(k_env, B), runner.env_state, u, env_params
-        )
-        next_value = Critic().apply(agent["critic"], info["final_obs"])
-        # online identification from the observed transition (collisions excluded)
-        st0 = runner.env_state
-        x, y = jax.vmap(
-            lambda s, v, acc, ep: si.transitions(s, v, v + ep.dt * acc, ep),
-            in_axes=(0, 0, 0, p_axis),
-        )(st0.s, st0.v, info["accel"], env_params)
-        si_state, _ = estimator.observe(k_si, runner.si_state, x, y, ~term)
-        ep_return = runner.ep_return + reward
-        done = term | trunc
-        tr = Transition(
-            obs=runner.obs,
-            s=st0.s,
-            v=st0.v,
-            f_hat=f_hat,
-            action=a,
-            logp=logp,
-            value=value,
-            next_value=next_value,
-            reward=reward * config.reward_scale,
-            raw_reward=reward,
-            terminated=term,
-            truncated=trunc,
-            infeasible=infeasible,
-            u_safe=u_safe,
-            h_cav=h_c,
-            episode_return=jnp.where(done, ep_return, 0.0),
-        )
-        runner = runner._replace(
-            env_state=nxt, obs=obs, si_state=si_state, ep_return=jnp.where(done, 0.0, ep_return)
-        )
-        return runner, tr
-
-    def loss_fn(agent, mb: Transition, adv, targets, env_params_mb):
-        def one(obs, s, v, f_hat, ep):
-            return policy_mean(agent, obs, s, v, f_hat, ep, safe_action)[1]
-
-        mu_s = jax.vmap(one, in_axes=(0, 0, 0, 0, p_axis))(
-            mb.obs, mb.s, mb.v, mb.f_hat, env_params_mb
-        )
-        value = Critic().apply(agent["critic"], mb.obs)
-        return ppo_loss(mu_s, jnp.exp(agent["log_std"]), value, mb, adv, targets, config)
-
-    def update(runner: RunnerState):
-        key, k_roll, k_perm = jax.random.split(runner.key, 3)
-        env_params = runner.env_params
-
-        runner, traj = jax.lax.scan(
-            lambda r, k: env_step(r, k, env_params), runner, jax.random.split(k_roll, T)
-        )  # traj fields: (T, B, ...)
-        adv, targets = gae(traj, config.gamma, config.gae_lambda)
-
-        # flatten (T, B) -> (T*B); per-platoon params follow their platoon index
-        def flat(x):
-            return x.reshape((T * B, *x.shape[2:]))
-
-        data = jax.tree.map(flat, (traj, adv, targets))
-        env_idx = jnp.tile(jnp.arange(B), T)
-
-        def epoch(carry, k):
-            agent, opt_state = carry
-            perm = jax.random.permutation(k, T * B)
-            shuffled = jax.tree.map(lambda x: x[perm], data)
-            idx_sh = env_idx[perm]
-            mbs = jax.tree.map(
-                lambda x: x.reshape((config.num_minibatches, -1, *x.shape[1:])), shuffled
-            )
-            idx_mb = idx_sh.reshape((config.num_minibatches, -1))
-
-            def minibatch(carry, inp):
-                agent, opt_state = carry
-                (tr, a, tg), ix = inp
-                ep_mb = jax.tree.map(lambda x: x[ix], env_params) if per_platoon else env_params
-                (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(agent, tr, a, tg, ep_mb)
-                updates, opt_state = tx.update(grads, opt_state, agent)
-                agent = optax.apply_updates(agent, updates)
-                aux["grad_norm"] = optax.tree.norm(grads)
-                return (agent, opt_state), aux
-
-            return jax.lax.scan(minibatch, (agent, opt_state), (mbs, idx_mb))
-
-        (agent, opt_state), aux = jax.lax.scan(
-            epoch, (runner.agent, runner.opt_state), jax.random.split(k_perm, config.update_epochs)
-        )
-        done = traj.terminated | traj.truncated
-        n_done = jnp.sum(done)
-        k_gain = cbf.gains(agent["cbf"], pc.dt)
-        metrics = {
-            "update": runner.update + 1,
-            "env_steps": (runner.update + 1) * T * B,
-            "episodes": n_done,
-            "mean_return": jnp.sum(traj.episode_return) / jnp.maximum(n_done, 1),
-            "mean_step_reward": jnp.mean(traj.raw_reward),
-            "collisions": jnp.sum(traj.terminated),
-            "infeasible": jnp.sum(traj.infeasible),
-            "min_h_cav": jnp.min(traj.h_cav),
-            "mean_abs_u_safe": jnp.mean(jnp.abs(traj.u_safe)),
-            "log_std": agent["log_std"],
-            "k_cav": k_gain.k_cav,
-            "k_feas": k_gain.k_feas,
-            **{k: v.mean() for k, v in aux.items()},
-            "ratio_first_max_dev": aux["ratio_max_dev"][0, 0],
-        }
-        runner = runner._replace(
-            agent=agent, opt_state=opt_state, key=key, update=runner.update + 1
-        )
-        return runner, metrics
-
-    return init, update
+    return train
