@@ -12,7 +12,8 @@ import pytest
 
 import jaxplatoon as jp
 from jaxplatoon import cbf, safety, si
-from jaxplatoon.ppo import TrainConfig, make_train, make_trainer, policy_mean
+from jaxplatoon.ppo import PRESETS, TrainConfig, make_train, make_trainer, policy_mean
+from jaxplatoon.ppo import train as ppo_train
 from jaxplatoon.ppo.checkpoint import load_run
 from jaxplatoon.ppo.run import train_run
 
@@ -49,11 +50,14 @@ def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
     p = jp.make_params()
     f_hat = jnp.zeros(5)
 
+    safe_action = safety.make_safe_action(qp)
+
+    @jax.jit  # one compilation for both states
     def grads_at(st):
         obs = jp.observation(st, p)
-        safe_action = safety.make_safe_action(qp)
-        mean = jax.grad(lambda prm: policy_mean(prm, obs, st.s, st.v, f_hat, p, safe_action)[1])
-        return jax.jit(mean)(params)
+        return jax.grad(lambda prm: policy_mean(prm, obs, st.s, st.v, f_hat, p, safe_action)[1])(
+            params
+        )
 
     def flat(tree):
         return np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
@@ -100,6 +104,49 @@ def test_short_safe_rl_si_training_improves_the_return_and_keeps_h_c_nonnegative
     assert int(np.asarray(m["collisions"]).sum()) == 0
 
 
+def test_the_oracle_estimate_stored_in_training_is_the_true_acceleration():
+    """With ``estimator="oracle"`` the safety layer inside a training step sees exactly the
+    HDVs' true accelerations (the env's own model plus the scenario override)."""
+    c = ppo_train.components(SMALL.replace(estimator="oracle", num_envs=4, num_steps=8))
+    runner = jax.jit(lambda k: ppo_train.init_runner(c, k))(jax.random.key(0))
+    st = runner.env_state  # off equilibrium, so the drivers accelerate
+    st = st.replace(v=st.v + jax.random.uniform(jax.random.key(3), st.v.shape, minval=-2, maxval=2))
+    runner = runner._replace(env_state=st)
+    _, tr = jax.jit(lambda r, k: ppo_train.env_step(c, r, k))(runner, jax.random.key(1))
+    want = jax.vmap(jp.true_accelerations, in_axes=(0, None))(runner.env_state, runner.env_params)
+    # the same function compiled in another graph: equal to float32 round-off
+    np.testing.assert_allclose(np.asarray(tr.f_hat), np.asarray(want), rtol=1e-6, atol=1e-6)
+    assert np.abs(np.asarray(want)).max() > 0.1  # not all zero: the drivers react
+
+
+def test_rls_inside_training_identifies_idm_drivers():
+    """IDM drivers with the RLS estimator in the safe_rl_si trainer: after three updates the
+    online estimate predicts the followers' accelerations at the platoons' final states (not
+    yet observed) far better than the untrained, nominal-initialised estimator, and explains
+    most of their variation."""
+    cfg = SMALL.replace(
+        estimator="rls",
+        platoon=jp.PlatoonConfig(model="idm"),
+        num_envs=8,
+        num_steps=64,
+        total_timesteps=8 * 64 * 3,
+    )
+    c = ppo_train.components(cfg)
+    runner, m = jax.jit(make_train(cfg))(jax.random.key(2))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves((runner.agent, m)))
+    st, ep = runner.env_state, runner.env_params
+    true = jax.vmap(jp.true_accelerations, in_axes=(0, None))(st, ep)[:, ep.cav + 1 :]
+
+    def mse(si_state):
+        pred = jax.vmap(c.estimator.predict, in_axes=(None, 0, None))(si_state, st, ep)
+        return float(jnp.mean((pred[:, ep.cav + 1 :] - true) ** 2))
+
+    trained = mse(runner.si_state)
+    untrained = mse(c.estimator.init(jax.random.key(0), cfg.num_envs))
+    assert trained < 0.05 * untrained, (trained, untrained)
+    assert trained < 0.1 * float(jnp.mean(true**2)), trained
+
+
 def test_same_seed_same_result():
     train = jax.jit(make_train(SMALL))
     r1, m1 = train(jax.random.key(3))
@@ -126,19 +173,19 @@ def test_vmapped_seeds_equal_seeds_run_one_by_one():
 
 
 def test_vmapped_safe_rl_si_seeds_do_not_interact():
-    """The paper's method (IPM safety layer, learned SI inside the scan) vmapped over seeds:
+    """The paper preset's method (IPM safety layer, learned SI inside the scan) at a small
+    size, over two updates, vmapped over seeds:
     a seed trains the same whether it sits first or second in the batch and whoever its
     neighbour is (one compilation; the ppo test above compares with unbatched runs)."""
-    cfg = SMALL.replace(
-        num_envs=4,
+    cfg = PRESETS["paper"].replace(  # the paper's choices (IPM, learned SI), two updates
         num_steps=16,
         total_timesteps=4 * 16 * 2,
         update_epochs=1,
         num_minibatches=2,
-        qp_method="ipm",
-        estimator="learned",
+        updates_per_chunk=2,
         learned_si=si.LearnedSIConfig(batch=16, buffer=256),
     )
+    assert (cfg.controller, cfg.qp_method, cfg.estimator_kind) == ("safe_rl_si", "ipm", "learned")
     train = jax.jit(jax.vmap(make_train(cfg)))
     k0, k1, k2 = jax.random.split(jax.random.key(5), 3)
     ra, ma = train(jnp.stack([k0, k1]))
@@ -246,14 +293,18 @@ def test_train_config_validation():
         TrainConfig(qp_method="osqp")
 
 
-def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path):
-    def run(*args):
-        return subprocess.run(
-            [sys.executable, "-m", "jaxplatoon", *args],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-        )
+def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path, capsys, monkeypatch):
+    """Each bad option: exit code 2 and one line on stderr. In-process through ``cli.main``
+    (what ``python -m jaxplatoon`` raises as its exit status), and once as a process."""
+    from jaxplatoon import cli
+
+    monkeypatch.chdir(tmp_path)
+
+    def status(args):
+        try:
+            return cli.main(args)
+        except SystemExit as e:  # argparse errors
+            return e.code
 
     for args in (
         ["train", "--num-envs", "0"],
@@ -263,11 +314,21 @@ def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path):
         ["frobnicate"],
         ["--watchdog", "0", "evaluate"],
     ):
-        r = run(*args)
-        assert r.returncode == 2, (args, r.stderr)
-        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
-    r = run("train", "--help")
-    assert r.returncode == 0 and "--preset" in r.stdout and "run directory" in r.stdout
+        code = status(args)
+        err = capsys.readouterr().err
+        assert code == 2, (args, err)
+        assert len(err.strip().splitlines()) == 1, err
+    assert not any(tmp_path.iterdir())  # nothing written by a rejected command
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxplatoon", "train", "--num-envs", "0"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert status(["train", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "--preset" in out and "run directory" in out
 
 
 def test_a_short_training_run_through_the_qpax_layer():

@@ -188,19 +188,11 @@ def test_ipm_no_nan_on_hard_float32_instances():
 
 
 def test_ipm_freezes_converged_lanes_and_reports_status():
+    """A lane that converged within 6 iterations holds exactly the same iterate whether the
+    batch stops at 6 iterations or runs on to 60 for slower lanes; the status counts only
+    the iterations that moved a lane, and s, z stay interior."""
     t, u, _ = testing.random_cbf_instances(jax.random.key(5), 600)
 
-    def f(t, u):
-        Q, q, G, h = cbf.qp_matrices(_feasible(t), u)
-        return solve_qp(Q, q, G, h, return_info=True, max_iter=60)
-
-    x, info = jax.jit(jax.vmap(f))(t, u)
-    assert info.iterations.max() <= 60
-    assert float(info.converged.mean()) > 0.95
-    assert np.asarray(info.s).min() > 0 and np.asarray(info.z).min() > 0  # stayed interior
-
-    # Freezing itself: a lane that converged within 6 iterations holds exactly the same
-    # iterate whether the batch stops at 6 iterations or runs on to 60 for slower lanes.
     def raw(t, u, max_iter):
         Q, q, G, h = cbf.qp_matrices(_feasible(t), u)
         return ipm.ipm_solve(Q, q, G, h, max_iter=max_iter, tol=1e-6, unroll=1)
@@ -211,6 +203,9 @@ def test_ipm_freezes_converged_lanes_and_reports_status():
     assert 0.2 < early.mean() and np.asarray(i60.iterations).max() > 6  # both kinds exist
     for a, b in ((x6, x60), (i6.s, i60.s), (i6.z, i60.z), (i6.iterations, i60.iterations)):
         np.testing.assert_array_equal(np.asarray(a)[early], np.asarray(b)[early])
+    assert (np.asarray(i6.iterations)[early] <= 6).all()
+    assert float(i60.converged.mean()) > 0.95
+    assert np.asarray(i60.s).min() > 0 and np.asarray(i60.z).min() > 0  # stayed interior
 
 
 def test_solve_qp_errors_name_the_problem():

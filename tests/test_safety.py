@@ -167,13 +167,17 @@ def test_forward_invariance_of_the_cav_safe_set():
     assert h_c[:, 0].min() > 0
     assert h_c[:, 1:][feasible_so_far].min() >= -1e-4
     assert not collided[infeasible.sum(1) == 0].any()
+    # not vacuous: every adversary drives the filter, which overrides it in most episodes,
+    # and full throttle holds the CAV on the safe set's boundary (h_c near 0)
+    acted = (np.abs(np.asarray(traj.extras["u_safe"])) > 1e-2).any(axis=1)
     for code, name in enumerate(ADVERSARIES):
         sel = np.asarray(K.ravel()) == code
         print(
-            f"{name}: {sel.sum()} episodes, {int(infeasible[sel].sum())} infeasible steps, "
-            f"min h_c {h_c[sel].min():.4f}"
+            f"{name}: {sel.sum()} episodes, filter acted in {acted[sel].mean():.0%}, "
+            f"{int(infeasible[sel].sum())} infeasible steps, min h_c {h_c[sel].min():.4f}"
         )
-    assert B >= 750
+        assert acted[sel].mean() > 0.5, name
+    assert h_c[np.asarray(K.ravel()) == 0][:, 1:].min() < 0.05
 
 
 def test_follower_cbfs_raise_the_minimum_follower_spacing_in_s2():

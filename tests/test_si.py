@@ -169,13 +169,31 @@ def test_replay_ring_buffer_wraps_and_skips_masked_rows():
 
 
 def test_estimators_plug_into_the_safety_filter():
+    """Each estimator's prediction is what the layer uses: the oracle gives exactly the
+    default (true accelerations) policy; every estimator's f_hat changes the executed
+    action against a zero prediction while vehicle 3 surges; all values are finite."""
     params = jp.scenario_params(jp.make_params(), jp.surge_behind(vehicle=3))
+    zero = si.base.stateless(lambda state, params: jnp.zeros(params.n), 2, False)
+
+    def executed(estimator, state):
+        pol = jp.safe_policy("car_following", estimator=estimator, si_state=state, method="exact")
+        traj, m = jp.simulate(pol, params, jax.random.key(0), steps=100)
+        assert np.isfinite(np.asarray(traj.u)).all() and np.isfinite(m["min_h_cav"]).all()
+        return np.asarray(traj.u)
+
+    u_true = np.asarray(
+        jp.simulate(
+            jp.safe_policy("car_following", method="exact"), params, jax.random.key(0), steps=100
+        )[0].u
+    )
+    u_zero = executed(zero, None)
+    assert np.abs(u_true - u_zero).max() > 0.1  # the followers' accelerations matter here
     for kind in si.ESTIMATORS:
         est = si.make(kind)
-        state = est.init(jax.random.key(0))
-        pol = jp.safe_policy("car_following", estimator=est, si_state=state, method="exact")
-        _, m = jp.simulate(pol, params, jax.random.key(0), steps=100)
-        assert np.isfinite(np.asarray(m["min_h_cav"])).all()
+        u = executed(est, est.init(jax.random.key(0)))
+        if kind == "oracle":
+            np.testing.assert_array_equal(u, u_true)
+        assert np.abs(u - u_zero).max() > 1e-3, kind
     eq = jp.equilibrium(params)
     # the nominal model at equilibrium predicts zero acceleration
     np.testing.assert_allclose(si.make("nominal").predict(None, eq, params), 0.0)
