@@ -26,6 +26,7 @@ _OVERRIDES = {
     "qp": "qp_method",
     "estimator": "estimator",
     "updates_per_chunk": "updates_per_chunk",
+    "nominal_alphas": "nominal_alphas",
 }
 
 
@@ -90,6 +91,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="heterogeneous OVM drivers (one SI model per platoon)",
     )
+    t.add_argument(
+        "--nominal-alphas",
+        type=float,
+        nargs=3,
+        metavar=("A1", "A2", "A3"),
+        help="coefficients of the nominal HDV model a1 ds - a2 dv + a3 dv_prev used "
+        "without SI (default 1 1 1; the authors' test script uses 3 3 3)",
+    )
     t.add_argument("--updates-per-chunk", type=int, help="updates between checkpoints")
 
     e = sub.add_parser("evaluate", help="evaluate a trained run or a built-in controller")
@@ -140,7 +149,8 @@ def _train(args) -> int:
     changes = {"controller": args.controller}
     for opt, fld in _OVERRIDES.items():
         if getattr(args, opt) is not None:
-            changes[fld] = getattr(args, opt)
+            value = getattr(args, opt)
+            changes[fld] = tuple(value) if isinstance(value, list) else value
     cfg = PRESETS[args.preset]
     try:
         if args.heterogeneous:

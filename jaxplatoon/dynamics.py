@@ -45,10 +45,13 @@ def assemble_accelerations(
     a_min,
     a_max,
 ) -> jax.Array:
-    """All vehicles' accelerations (n,): HDVs by their model, the CAV by ``u_cav``, the head by
-    ``a_head``; then the overrides; HDV and CAV values saturated to [a_min, a_max]."""
+    """All vehicles' accelerations (n,): HDVs by their model and the CAV by ``u_cav``, both
+    saturated to [a_min, a_max]; the head by ``a_head``; then the scenario overrides.
+
+    An override is applied as given, unclipped: it is what that driver does (a safety-region
+    cell brakes at up to 6 m/s^2, beyond a_min). Only the car-following model's own output
+    and the CAV's command are saturated.
+    """
     a = hdv_accelerations(model, s, v, cf_params)
-    a = a.at[cav].set(u_cav).at[0].set(a_head)
-    a = jnp.where(override_mask, override_accel, a)
-    sat = jnp.clip(a, a_min, a_max)
-    return sat.at[0].set(a[0])
+    a = jnp.clip(a.at[cav].set(u_cav), a_min, a_max).at[0].set(a_head)
+    return jnp.where(override_mask, override_accel, a)

@@ -24,13 +24,17 @@ class Trajectory(NamedTuple):
     extras: dict  # controller diagnostics, each (T,)
 
 
+H_TOL = 1e-4  # m, the tolerance below zero before h counts as negative
+
+
 def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
     """Per-rollout safety, efficiency and stability metrics of one (unbatched) trajectory.
 
     - ``collision``: any spacing <= 0;
     - ``min_spacing``: per vehicle 1..n-1, (n-1,);
     - ``min_h_cav``: min of ``s_c - tau v_c``; ``min_h_followers``: min of ``s_j - tau v_j``;
-    - ``steps_h_negative``: steps with ``s_c - tau v_c < 0``;
+    - ``steps_h_negative``: steps with ``s_c - tau v_c < -H_TOL`` (``H_TOL`` = 1e-4 m: float32
+      round-off on a CBF held at its boundary, about 1e-6 m, is not a violation);
     - ``mean_headway``: mean of ``s_c / v_c`` over steps with ``v_c > 0.1`` m/s;
     - ``string_stability``: head-to-tail ratio of velocity-deviation energy,
       ``sum_t (v_last - v*)^2`` over the largest ``sum_t (v_i - v*)^2`` among the vehicles
@@ -50,7 +54,7 @@ def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
         "min_spacing": jnp.min(traj.s[:, 1:], axis=0),
         "min_h_cav": jnp.min(h_c),
         "min_h_followers": jnp.min(h_f, axis=0),
-        "steps_h_negative": jnp.sum(h_c < 0.0),
+        "steps_h_negative": jnp.sum(h_c < -H_TOL),
         "mean_headway": jnp.sum(headway) / jnp.maximum(jnp.sum(moving), 1),
         "string_stability": dev_tail / jnp.maximum(dev_head, 1e-9),
         "return": jnp.sum(traj.reward),

@@ -43,14 +43,22 @@ def surge_behind(vehicle=3, accel=1.0, t_accel=4.0, t_hold=4.0) -> Disturbance:
     )
 
 
-def grid_cell(vehicle, magnitude, duration, sign) -> Disturbance:
-    """A safety-region cell: ``sign * magnitude`` for ``duration/2`` s, then 0 as long."""
-    half = 0.5 * jnp.asarray(duration, jnp.float32)
+def grid_cell(vehicle, magnitude, duration, sign, dt=0.1) -> Disturbance:
+    """A safety-region cell: ``sign * magnitude`` for the first half of a ``duration``-second
+    window, then 0 for the rest.
+
+    The window is defined in whole steps, ``k = round(duration / dt)``: ``ceil(k / 2)``
+    active steps, then ``k - ceil(k / 2)`` holding steps. Rounding each half on its own
+    would split odd windows unevenly (0.3 s as 2 + 1 steps but 0.5 s as 2 + 3 under
+    round-half-even); this rule always gives the odd step to the active phase.
+    """
+    k = jnp.round(jnp.asarray(duration, jnp.float32) / dt)
+    k_active = jnp.ceil(0.5 * k)
     return Disturbance(
         jnp.asarray(vehicle, jnp.int32),
         sign * jnp.abs(jnp.asarray(magnitude, jnp.float32)),
-        half,
-        half,
+        k_active * dt,
+        (k - k_active) * dt,
     )
 
 

@@ -10,6 +10,7 @@ import pytest
 
 import jaxplatoon as jp
 from jaxplatoon.car_following import idm_params, ovm_params
+from jaxplatoon.rollout import H_TOL
 
 CFG = jp.PlatoonConfig()
 
@@ -162,13 +163,13 @@ def _numpy_s1(vehicle, decel, steps=400, n=5, cav=2):
         a = np.zeros(n)
         for i in range(1, n):
             a[i] = accel(s[i], v[i], v[i - 1])
+        a[1:] = np.clip(a[1:], -5, 5)  # the model's output is saturated, an override is not
         if t < 25:
             a[vehicle] = -decel
         elif t < 50:
             a[vehicle] = 0.0
         elif vehicle == 0:
             a[0] = min(decel, max(-decel, (15.0 - v[0]) / dt))
-        a[1:] = np.clip(a[1:], -5, 5)
         v_new = np.maximum(0.0, v + dt * a)
         v_new[0] = min(v_new[0], vmax)
         s_new = s.copy()
@@ -190,6 +191,34 @@ def test_s1_car_following_matches_numpy_reimplementation(vehicle):
     np.testing.assert_allclose(traj.v[0, 25, vehicle], 5.0, atol=1e-4)
     np.testing.assert_allclose(traj.v[0, 50, vehicle], 5.0, atol=1e-4)
     assert not bool(m["collision"][0])
+
+
+def test_an_override_beyond_the_actuator_limit_is_applied_unclipped():
+    """HDV 1 brakes at 6 m/s^2 (beyond a_min = -5) for 2.5 s: it decelerates at 6, as the
+    NumPy platoon does, while the car-following reactions behind it stay saturated at -5."""
+    params = jp.scenario_params(jp.make_params(), jp.brake_ahead(vehicle=1, decel=6.0))
+    traj, _ = jp.simulate("car_following", params, jax.random.key(0))
+    np.testing.assert_allclose(traj.a[0, :25, 1], -6.0)
+    np.testing.assert_allclose(traj.v[0, 25, 1], 15.0 - 15.0, atol=1e-4)
+    behind = np.asarray(traj.a[0, :, 2:])
+    assert behind.min() == -5.0  # the models wanted more than 5 and were saturated
+    s_ref, v_ref = _numpy_s1(1, 6.0)
+    np.testing.assert_allclose(traj.v[0], v_ref, atol=2e-3)
+    np.testing.assert_allclose(traj.s[0][:, 1:], s_ref[:, 1:], atol=2e-3)
+
+
+@pytest.mark.parametrize("duration", [0.0, 0.1, 0.3, 0.5, 0.7, 2.5, 7.9, 8.0])
+def test_grid_windows_are_whole_steps_with_the_odd_step_active(duration):
+    """A grid cell of T seconds: k = round(T / dt) steps, ceil(k/2) active then the rest
+    holding, then the HDV's own model again."""
+    k = round(duration / 0.1)
+    params = jp.scenario_params(jp.make_params(), jp.grid_cell(1, 3.0, duration, -1.0))
+    traj, _ = jp.simulate("zero", params, jax.random.key(0), steps=k + 5)
+    a1 = np.asarray(traj.a[0, :, 1])
+    k_on = math.ceil(k / 2)
+    np.testing.assert_array_equal(a1[:k_on], -3.0)
+    np.testing.assert_array_equal(a1[k_on:k], 0.0)
+    assert k == 0 or a1[k] > 0  # released: the driver speeds back up towards v*
 
 
 def test_s2_surge_profile():
@@ -342,5 +371,10 @@ def test_rollout_metrics_on_a_hand_built_trajectory():
     np.testing.assert_allclose(m["return"], -2.5)
     assert int(m["infeasible"]) == 2
     np.testing.assert_allclose(m["mean_abs_u_safe"], 1.0)
+    # round-off below zero is not a violation; beyond H_TOL it is
+    near = traj._replace(s=traj.s.at[1, 1].set(3.0 - 0.5 * H_TOL))
+    far = traj._replace(s=traj.s.at[1, 1].set(3.0 - 2.0 * H_TOL))
+    assert int(jax.jit(jp.metrics)(near, p)["steps_h_negative"]) == 1
+    assert int(jax.jit(jp.metrics)(far, p)["steps_h_negative"]) == 2
     crashed = traj._replace(s=traj.s.at[3, 2].set(0.0))
     assert bool(jax.jit(jp.metrics)(crashed, p)["collision"])

@@ -147,6 +147,35 @@ def test_rls_inside_training_identifies_idm_drivers():
     assert trained < 0.1 * float(jnp.mean(true**2)), trained
 
 
+def test_per_platoon_rls_in_training_learns_each_platoons_own_drivers():
+    """Heterogeneous drivers, one RLS model per platoon inside the trainer: each platoon's
+    model predicts its own followers far better than its neighbour's model does. The
+    trained policy then runs with platoon 0's models on platoon 0's drivers."""
+    cfg = SMALL.replace(
+        estimator="rls",
+        platoon=jp.PlatoonConfig(heterogeneous=True),
+        num_envs=8,
+        num_steps=64,
+        total_timesteps=8 * 64 * 3,
+    )
+    c = ppo_train.components(cfg)
+    assert c.estimator.platoon_axis == 0
+    runner, m = jax.jit(make_train(cfg))(jax.random.key(2))
+    st, ep = runner.env_state, runner.env_params
+    true = jax.vmap(jp.true_accelerations)(st, ep)[:, ep.cav + 1 :]
+
+    def mse(si_state):
+        pred = jax.vmap(c.estimator.predict)(si_state, st, ep)[:, ep.cav + 1 :]
+        return float(jnp.mean((pred - true) ** 2))
+
+    own = mse(runner.si_state)
+    neighbour = mse(jax.tree.map(lambda x: jnp.roll(x, 1, axis=0), runner.si_state))
+    assert own < 0.25 * neighbour and own < 0.5 * float(jnp.mean(true**2)), (own, neighbour)
+    p0 = jp.scenario_params(jax.tree.map(lambda x: x[0], ep), jp.brake_ahead(vehicle=1))
+    traj, met = jp.simulate(ppo_train.trained_policy(runner, cfg), p0, jax.random.key(0))
+    assert np.isfinite(np.asarray(traj.u)).all() and not bool(met["collision"][0])
+
+
 def test_same_seed_same_result():
     train = jax.jit(make_train(SMALL))
     r1, m1 = train(jax.random.key(3))

@@ -37,6 +37,10 @@ class TrainConfig:
     qp_method: str = "ipm"
     estimator: str = ""  # "" = the controller's default (nominal / learned)
     learned_si: LearnedSIConfig = field(default_factory=LearnedSIConfig)
+    # The nominal HDV model F = a1 ds - a2 dv + a3 dv_prev of "safe RL without SI" (the
+    # nominal estimator): (1, 1, 1), the learned model's untrained values; the authors' test
+    # script uses (3, 3, 3), which changes whether that controller collides in S2.
+    nominal_alphas: tuple[float, float, float] = (1.0, 1.0, 1.0)
     platoon: PlatoonConfig = field(default_factory=PlatoonConfig)
     updates_per_chunk: int = 5  # updates between progress reports and checkpoints
 
@@ -75,6 +79,11 @@ class TrainConfig:
         need(self.reward_scale > 0, "reward_scale", "> 0")
         need(self.qp_method in FILTER_METHODS, "qp_method", f"one of {FILTER_METHODS}")
         need(self.estimator in ("", *ESTIMATORS), "estimator", f"'' or one of {ESTIMATORS}")
+        need(
+            len(self.nominal_alphas) == 3 and all(float(a) >= 0 for a in self.nominal_alphas),
+            "nominal_alphas",
+            "three coefficients >= 0",
+        )
 
     @property
     def num_updates(self) -> int:

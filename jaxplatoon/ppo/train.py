@@ -102,7 +102,11 @@ def components(config: TrainConfig) -> Components:
     method = None if config.controller == "ppo" else config.qp_method
     pc = config.platoon
     estimator = si.make(
-        config.estimator_kind, pc, per_platoon=pc.heterogeneous, learned_cfg=config.learned_si
+        config.estimator_kind,
+        pc,
+        per_platoon=pc.heterogeneous,
+        learned_cfg=config.learned_si,
+        nominal_alphas=config.nominal_alphas,
     )
     return Components(config, safety.make_safe_action(method), estimator, make_optimizer(config))
 
