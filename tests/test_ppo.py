@@ -369,11 +369,16 @@ def test_a_short_training_run_through_the_qpax_layer():
     assert float(m["ratio_first_max_dev"][0]) <= 1e-4
 
 
-def test_the_end_of_a_run_through_the_cli(tmp_path):
+def test_the_end_of_a_run_through_the_cli(tmp_path, capsys, monkeypatch):
     """train to completion (figures, evaluation, status), the "already complete" path,
-    evaluate --run-dir on the complete run, evaluate a built-in controller, and si-eval."""
+    evaluate --run-dir on the complete run, evaluate a built-in controller, and si-eval.
+    The first train and the watchdog run are processes; the rest call ``cli.main``, the
+    function ``python -m jaxplatoon`` runs, in this process (no second import of JAX)."""
+    from jaxplatoon import cli
 
-    def run(*args):
+    monkeypatch.chdir(tmp_path)
+
+    def process(*args):
         r = subprocess.run(
             [sys.executable, "-m", "jaxplatoon", *args],
             capture_output=True,
@@ -382,6 +387,12 @@ def test_the_end_of_a_run_through_the_cli(tmp_path):
         )
         assert r.returncode == 0, (args, r.stderr[-3000:])
         return r.stdout
+
+    def run(*args):
+        code = cli.main(list(args))
+        out, err = capsys.readouterr()
+        assert code == 0, (args, err[-3000:])
+        return out
 
     tiny = [
         "--controller",
@@ -403,7 +414,7 @@ def test_the_end_of_a_run_through_the_cli(tmp_path):
         "--run-dir",
         "run",
     ]
-    out = run("train", *tiny)
+    out = process("train", *tiny)
     run_dir = tmp_path / "run"
     for name in (
         "config.json",
