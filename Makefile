@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: train test bench lint format clean
+.PHONY: train test bench reproduce lint format clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -13,6 +13,9 @@ $(STAMP): pyproject.toml
 
 train: $(STAMP)
 	$(PY) -m jaxplatoon train $(ARGS)
+
+reproduce: $(STAMP)
+	$(PY) -m jaxplatoon reproduce $(ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -n 2 -q --doctest-modules jaxplatoon tests

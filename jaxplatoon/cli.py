@@ -122,7 +122,32 @@ def build_parser() -> argparse.ArgumentParser:
         help="driver populations (rows of the table): identical OVM (the paper's), "
         "heterogeneous OVM, IDM; default all",
     )
+    r = sub.add_parser(
+        "reproduce",
+        help="train the paper's controllers over seeds and regenerate its evidence",
+        description="Train PPO, safe RL and safe RL with SI (paper preset, 5 seeds each, "
+        "vmapped), run the case studies, safety regions, statistics and SI comparison, and "
+        "write OUT/figures/, OUT/metrics.json and OUT/REPORT.md. Complete runs in "
+        "OUT/runs/ are reused.",
+    )
+    r.add_argument("--out", default="results", help="output folder (default: results)")
+    r.add_argument("--smoke", action="store_true", help="a tiny budget that runs every stage")
+    r.add_argument("--seeds", type=int, help="seeds per controller (default 5; smoke 2)")
     return p
+
+
+def _reproduce(args) -> int:
+    import dataclasses
+
+    from jaxplatoon.reproduce import FULL, SMOKE, reproduce
+
+    rc = SMOKE if args.smoke else FULL
+    if args.seeds is not None:
+        if args.seeds < 1:
+            return _error(f"--seeds must be >= 1, got {args.seeds}")
+        rc = dataclasses.replace(rc, seeds=args.seeds)
+    reproduce(args.out, rc, report=lambda msg: print(msg, flush=True))
+    return 0
 
 
 def _error(message: str) -> int:
@@ -301,4 +326,6 @@ def main(argv=None) -> int:
             return _train(args)
         if args.command == "evaluate":
             return _evaluate(args)
+        if args.command == "reproduce":
+            return _reproduce(args)
         return _si_eval(args)

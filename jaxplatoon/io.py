@@ -1,4 +1,5 @@
-"""Atomic file writes: nothing is ever left half-written."""
+"""Atomic file writes (nothing is ever left half-written), markdown tables, and the
+description of the machine that produced a result."""
 
 from __future__ import annotations
 
@@ -48,3 +49,28 @@ def markdown_table(columns, rows, fmt=str) -> str:
         cells = [r.get(c, "") for c in columns] if isinstance(r, dict) else list(r)
         lines.append("| " + " | ".join(fmt(c) for c in cells) + " |")
     return "\n".join(lines)
+
+
+def machine() -> dict:
+    """What produced a result: CPU model, cores, JAX version and backend, Python, date."""
+    import platform
+    import time
+
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }

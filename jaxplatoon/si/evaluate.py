@@ -64,7 +64,7 @@ def train_online(
     return si_state, losses
 
 
-def prediction_mse(
+def predictions(
     key,
     estimator: si.Estimator,
     si_state,
@@ -74,7 +74,9 @@ def prediction_mse(
     steps: int = 200,
     cav_noise: float = 0.5,
 ):
-    """Acceleration-prediction MSE per position on held-out 200-step rollouts, (n_pos,)."""
+    """Held-out rollouts of the training scenario: ``(f_hat, a_obs)``, each
+    (steps, num_platoons, n_pos), the estimate and the observed acceleration per position
+    (:func:`jaxplatoon.si.positions`)."""
     B = num_platoons
     p_axis = estimator.platoon_axis
     k_reset, k_run = jax.random.split(key)
@@ -91,6 +93,13 @@ def prediction_mse(
         return nxt, (f_hat[:, pos], info["accel"][:, pos])
 
     _, (f_hat, a_obs) = jax.lax.scan(body, states, jax.random.split(k_run, steps))
+    return f_hat, a_obs
+
+
+def prediction_mse(key, estimator: si.Estimator, si_state, params, **kwargs):
+    """Acceleration-prediction MSE per position on held-out 200-step rollouts, (n_pos,);
+    keywords as :func:`predictions`."""
+    f_hat, a_obs = predictions(key, estimator, si_state, params, **kwargs)
     return jnp.mean((f_hat - a_obs) ** 2, axis=(0, 1))
 
 

@@ -1,0 +1,124 @@
+"""The paper's analyses as pure, vectorised functions: case studies, safety regions,
+collision steps and intervals over seeds.
+
+Every function takes a policy ``(key, obs, state, params) -> (u, extras)`` (see
+:mod:`jaxplatoon.controllers`) and :class:`~jaxplatoon.env.EnvParams`, and runs under
+``jit``; a safety region is one vmapped call over its grid of disturbances.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxplatoon import env as env_lib
+from jaxplatoon.cbf import cbf_values
+from jaxplatoon.rollout import Trajectory, rollout
+from jaxplatoon.scenarios import grid_cell
+
+# The paper's safety-region grid: magnitude 0-6 m/s^2 x duration 0-8 s, step 0.1.
+REGION_MAGNITUDES = np.round(np.arange(61) * 0.1, 1)
+REGION_DURATIONS = np.round(np.arange(81) * 0.1, 1)
+
+
+def collision_step(traj: Trajectory) -> jax.Array:
+    """The first step whose transition leaves a spacing <= 0 (0-based), or -1 for none.
+
+    Step t moves state t to state t + 1, so a collision at step t shows in ``traj.s[t+1]``.
+    """
+    hit = jnp.any(traj.s[1:, 1:] <= 0.0, axis=-1)
+    return jnp.where(jnp.any(hit), jnp.argmax(hit), -1)
+
+
+def case_study(policy, params: env_lib.EnvParams, key, steps: int | None = None) -> dict:
+    """One platoon's rollout as the time series the paper plots.
+
+    Returns arrays: ``t`` (T+1,) s; ``s``, ``v`` (T+1, n); ``a`` (T, n); ``u``, ``u_rl``,
+    ``u_safe`` (T,) (``u_rl`` is what the policy asked for before the safety layer,
+    ``u_safe = u - u_rl``); ``h_cav`` (T+1,) = s_c - tau v_c; ``h_followers`` (T+1, n_f),
+    the reduced-order ``h_j = s_j - s_c - tau (v_j - v_c)``; ``collision_step`` ().
+    """
+    T = params.episode_steps if steps is None else int(steps)
+    traj = rollout(policy, key, params, T)
+    h_cav, h_f = jax.vmap(lambda s, v: cbf_values(s, v, params.cav, params.tau))(traj.s, traj.v)
+    u_safe = traj.extras.get("u_safe", jnp.zeros_like(traj.u))
+    return {
+        "t": jnp.arange(T + 1) * params.dt,
+        "s": traj.s,
+        "v": traj.v,
+        "a": traj.a,
+        "u": traj.u,
+        "u_rl": traj.u - u_safe,
+        "u_safe": u_safe,
+        "h_cav": h_cav,
+        "h_followers": h_f,
+        "collision_step": collision_step(traj),
+    }
+
+
+def safety_region(
+    policy,
+    params: env_lib.EnvParams,
+    key,
+    *,
+    vehicle: int,
+    sign: float,
+    magnitudes=REGION_MAGNITUDES,
+    durations=REGION_DURATIONS,
+    steps: int | None = None,
+) -> jax.Array:
+    """Boolean map (M, D): the platoon stays collision-free when ``vehicle`` accelerates at
+    ``sign * magnitude`` for the first half of a ``duration`` window (then holds its speed;
+    :func:`jaxplatoon.scenarios.grid_cell`), over a ``steps``-step episode.
+
+    ``params`` is one scenario (head noise off: :func:`jaxplatoon.env.scenario_params`);
+    every cell runs from the same key, so cells differ only in their disturbance.
+    """
+    T = params.episode_steps if steps is None else int(steps)
+    M, D = jnp.meshgrid(jnp.asarray(magnitudes), jnp.asarray(durations), indexing="ij")
+    cells = jax.vmap(lambda m, d: grid_cell(vehicle, m, d, sign, params.dt))(M.ravel(), D.ravel())
+
+    def safe(disturbance):
+        traj = rollout(policy, key, params.replace(disturbance=disturbance), T)
+        return collision_step(traj) < 0
+
+    return jax.vmap(safe)(cells).reshape(M.shape)
+
+
+def safe_durations(safe, durations=REGION_DURATIONS) -> np.ndarray:
+    """Per magnitude, the longest duration d such that every cell up to d is safe (M,);
+    0 where even the shortest window collides."""
+    safe = np.asarray(safe, bool)
+    n_ok = np.cumprod(safe, axis=-1).sum(-1)
+    d = np.asarray(durations, np.float64)
+    return np.where(n_ok > 0, d[np.maximum(n_ok - 1, 0)], 0.0)
+
+
+def region_summary(safe, durations=REGION_DURATIONS) -> dict:
+    """Safe cells, their share in percent, and the safe duration per magnitude."""
+    safe = np.asarray(safe, bool)
+    return {
+        "safe_cells": int(safe.sum()),
+        "cells": int(safe.size),
+        "safe_percent": float(100.0 * safe.mean()),
+        "safe_duration_s": safe_durations(safe, durations).tolist(),
+    }
+
+
+# Student-t 97.5 % quantiles for 1..30 degrees of freedom (two-sided 95 % intervals).
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+
+
+def mean_ci(x, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over ``axis`` and the half-width of its 95 % Student-t interval (NaN for a
+    single sample: an interval needs at least two seeds)."""
+    x = np.asarray(x, np.float64)
+    n = x.shape[axis]
+    mean = x.mean(axis=axis)
+    if n < 2:
+        return mean, np.full_like(mean, np.nan)
+    t = _T975[n - 2] if n - 1 <= len(_T975) else 1.96
+    return mean, t * x.std(axis=axis, ddof=1) / np.sqrt(n)
