@@ -37,7 +37,8 @@ def case_study(policy, params: env_lib.EnvParams, key, steps: int | None = None)
     Returns arrays: ``t`` (T+1,) s; ``s``, ``v`` (T+1, n); ``a`` (T, n); ``u``, ``u_rl``,
     ``u_safe`` (T,) (``u_rl`` is what the policy asked for before the safety layer,
     ``u_safe = u - u_rl``); ``h_cav`` (T+1,) = s_c - tau v_c; ``h_followers`` (T+1, n_f),
-    the reduced-order ``h_j = s_j - s_c - tau (v_j - v_c)``; ``collision_step`` ().
+    the reduced-order ``h_j = s_j - s_c - tau (v_j - v_c)``; ``collision_step`` () and
+    ``cav`` (), the CAV's index.
     """
     T = params.episode_steps if steps is None else int(steps)
     traj = rollout(policy, key, params, T)
@@ -54,6 +55,7 @@ def case_study(policy, params: env_lib.EnvParams, key, steps: int | None = None)
         "h_cav": h_cav,
         "h_followers": h_f,
         "collision_step": collision_step(traj),
+        "cav": jnp.int32(params.cav),
     }
 
 

@@ -276,6 +276,10 @@ def _si_eval(args) -> int:
         f"Command: `python -m jaxplatoon si-eval --steps {args.steps} --platoons "
         f"{args.platoons}`.",
         "",
+        'The paper reports the MSE of "vehicle 4", but the authors\' `Compare_SI.py` scores '
+        "their first follower model, vehicle 3 here: `paper_vehicle_4` may belong to either "
+        "follower column.",
+        "",
         markdown_table(cols, rows, lambda x: f"{x:.2e}" if isinstance(x, float) else str(x)),
     ]
     out = Path(args.out)

@@ -170,16 +170,19 @@ def reproduction_figures(out, *, curves, si, cases, regions, rc) -> list[str]:
             r = cases[name][case]
             t = r["t"][0]
             n = r["s"][0].shape[-1]
-            for i in range(1, n):
-                row[0].plot(t, r["s"][0][:, i], lw=1, label=f"veh. {i}")
-            for i in range(n):
-                row[1].plot(t, r["v"][0][:, i], lw=1, label=f"veh. {i}")
-                row[2].plot(t[1:], r["a"][0][:, i], lw=1, label=f"veh. {i}")
+            cav = int(np.asarray(r["cav"]).flat[0])
+            for i in range(n):  # one colour per vehicle in every panel
+                kw = dict(lw=1.6 if i == cav else 1, color=f"C{i}")
+                label = f"veh. {i}" + (" (CAV)" if i == cav else "")
+                if i > 0:
+                    row[0].plot(t, r["s"][0][:, i], **kw)
+                row[1].plot(t, r["v"][0][:, i], label=label, **kw)
+                row[2].plot(t[1:], r["a"][0][:, i], **kw)
             for lim in (-5.0, 5.0):
                 row[2].axhline(lim, color="r", ls=":", lw=1)
             step = int(np.asarray(r["collision_step"])[0])
             status = "collision at %.1f s" % (step * 0.1) if step >= 0 else "no collision"
-            row[0].set_ylabel(f"{LABELS[name]}\nspacing (m)")
+            row[0].set_ylabel(f"{LABELS[name]}\nspacing to leader (m)")
             row[1].set_ylabel("speed (m/s)")
             row[2].set_ylabel("accel. (m/s$^2$)")
             row[1].set_title(f"{title}: {LABELS[name]}, {status}", fontsize=9)
@@ -187,7 +190,7 @@ def reproduction_figures(out, *, curves, si, cases, regions, rc) -> list[str]:
                 ax.grid(alpha=0.3)
         for ax in axes[-1]:
             ax.set_xlabel("time (s)")
-        axes[0][0].legend(fontsize=6)
+        axes[0][1].legend(fontsize=6, ncol=2)
         fig.tight_layout()
         save(fig, f"states_{case}.png")
     return names

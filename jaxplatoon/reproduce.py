@@ -120,7 +120,9 @@ def _train_one(config: TrainConfig, seeds: int, run_dir: Path, report) -> tuple:
             if runner is not None:
                 with np.load(run_dir / "metrics.npz") as z:
                     report(f"  {config.controller}: reusing the complete run in {run_dir}")
-                    return runner, {k: z[k] for k in z.files}
+                    metrics = {k: z[k] for k in z.files}
+                metrics["wall_s"] = json.loads(status.read_text()).get("wall_s")
+                return runner, metrics
     run_dir.mkdir(parents=True, exist_ok=True)
     write_config(run_dir, config, seeds)  # "seed" records the number of seeds here
 
@@ -147,7 +149,9 @@ def _train_one(config: TrainConfig, seeds: int, run_dir: Path, report) -> tuple:
     with open(buf.with_suffix(".tmp.npz"), "wb") as f:
         np.savez(f, **metrics)
     buf.with_suffix(".tmp.npz").replace(buf)
-    atomic_write_text(status, json.dumps({"complete": True, "updates": done}))
+    wall = time.perf_counter() - t0
+    atomic_write_text(status, json.dumps({"complete": True, "updates": done, "wall_s": wall}))
+    metrics["wall_s"] = wall
     return runner, metrics
 
 
@@ -328,6 +332,11 @@ def _case_summary(cases: dict) -> dict:
                 "min_h_followers": np.min(r["h_followers"], axis=1).tolist(),
                 "u_min": np.min(r["u"], axis=-1).tolist(),
                 "u_max": np.max(r["u"], axis=-1).tolist(),
+                # what the policy asked for and how fast the CAV went in the first 8 s
+                "u_rl_mean_8s": np.mean(r["u_rl"][:, :80], axis=-1).tolist(),
+                "v_cav_max_8s": np.max(
+                    r["v"][:, :81, int(np.asarray(r["cav"]).flat[0])], axis=-1
+                ).tolist(),
             }
     return out
 
@@ -432,17 +441,29 @@ def claims(metrics: dict) -> list[dict]:
         return sum(s >= 0 for s in steps), len(steps)
 
     def case_row(case, claim, expect):
-        parts, ok = [], True
+        parts, ok, wrong = [], True, []
         for name, should_collide in expect.items():
             k, n = collides(name, case)
             parts.append(f"{name} {k}/{n}")
-            ok &= (k == n) if should_collide else (k == 0)
+            right = (k == n) if should_collide else (k == 0)
+            ok &= right
+            if not right and not should_collide:
+                wrong.append(name)
+        note = ""
+        if wrong:  # the evidence on why a safe controller collided
+            c = cases[wrong[-1]][case]
+            note = (
+                f"{wrong[-1]} in the first 8 s: mean u_rl {np.mean(c['u_rl_mean_8s']):.2f} "
+                f"m/s^2 (the actor brakes and leaves the lifting to the soft follower CBF), "
+                f"CAV top speed {np.mean(c['v_cav_max_8s']):.2f} m/s (the hard feasibility "
+                "bound caps it at v_(c-1) + tau |a_min| = 16.5 m/s; the surging HDV holds 19)"
+            )
         return {
             "claim": claim,
             "paper": ", ".join(f"{n} {'collides' if c else 'safe'}" for n, c in expect.items()),
             "ours": "seeds colliding: " + ", ".join(parts),
             "holds": "yes" if ok else "no",
-            "note": "",
+            "note": note,
         }
 
     rows.append(
@@ -482,10 +503,20 @@ def claims(metrics: dict) -> list[dict]:
         k = sum(s >= 0 for s in alt["collision_step"])
         r["note"] = (
             f"safe RL without SI uses the nominal model (1, 1, 1); with the authors' "
-            f"(3, 3, 3) at test time {k}/{len(alt['collision_step'])} seeds collide"
-        )
+            f"(3, 3, 3) at test time {k}/{len(alt['collision_step'])} seeds collide. " + r["note"]
+        ).strip()
     rows.append(r)
     return rows
+
+
+def _train_wall_sentence(walls) -> str:
+    if not walls:
+        return ""
+    return (
+        "Training runs used (their own wall-clock when trained, compilation included): "
+        + ", ".join(f"{k} {'unrecorded' if v is None else f'{v:.0f} s'}" for k, v in walls.items())
+        + "."
+    )
 
 
 def write_report(metrics: dict, out) -> str:
@@ -499,6 +530,7 @@ def write_report(metrics: dict, out) -> str:
         f"Machine: {metrics['machine']}. Budget: {metrics['config']['budget']}.",
         "",
         "Stage wall-clock: " + ", ".join(f"{k} {v:.0f} s" for k, v in stages.items()) + ".",
+        _train_wall_sentence(metrics.get("train_wall_s")),
         "",
         "Values are means over seeds with a 95 % Student-t interval (± half-width).",
         "",
@@ -566,6 +598,8 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
         fig_dir, curves=curves, si=si_cmp, cases=cases, regions=regions, rc=rc
     )
     metrics = {
+        # how long each training run used here took when it was trained (None: unrecorded)
+        "train_wall_s": {n: m.get("wall_s") for n, (_, m, _) in trained.items()},
         "machine": "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine()),
         "config": {
             "budget": "smoke (tiny)" if rc.smoke else "paper preset",
