@@ -111,8 +111,12 @@ def _train_one(config: TrainConfig, seeds: int, run_dir: Path, report) -> tuple:
     keys = jax.random.split(jax.random.key(0), seeds)
     like = jax.jit(jax.vmap(init))(keys)
     status = run_dir / "status.json"
+    why = "incomplete"
     if status.exists() and (run_dir / "metrics.npz").exists():
-        old, old_seeds = read_config(run_dir)
+        try:
+            old, old_seeds = read_config(run_dir)
+        except ValueError as err:
+            old, old_seeds, why = None, None, str(err)
         if old == config and old_seeds == seeds:
             _, runner = Checkpoints(run_dir / "checkpoints", read_only=True).restore_newest(
                 like, report
@@ -123,7 +127,14 @@ def _train_one(config: TrainConfig, seeds: int, run_dir: Path, report) -> tuple:
                     metrics = {k: z[k] for k in z.files}
                 metrics["wall_s"] = json.loads(status.read_text()).get("wall_s")
                 return runner, metrics
-    run_dir.mkdir(parents=True, exist_ok=True)
+            why = "no checkpoint restores"
+        elif old is not None:
+            why = "a different configuration"
+    if run_dir.exists():  # never reuse or overwrite a stale run: set it aside, keep it
+        aside = run_dir.with_name(f"{run_dir.name}.superseded-{time.strftime('%Y%m%dT%H%M%S')}")
+        run_dir.rename(aside)
+        report(f"  {config.controller}: {run_dir} holds {why}; moved it to {aside}")
+    run_dir.mkdir(parents=True)
     write_config(run_dir, config, seeds)  # "seed" records the number of seeds here
 
     def chunk(runner, n):

@@ -122,3 +122,12 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
         assert jax.tree.leaves(runner.agent)[0].shape[0] == rc.seeds
     assert sum("reusing the complete run" in line for line in log) == 3
     assert not any("update" in line for line in log)
+    # a run that cannot be trusted (damaged config) is set aside, kept, and trained again
+    (tmp_path / "runs" / "ppo" / "config.json").write_text("{damaged")
+    log.clear()
+    ppo_dir = tmp_path / "runs" / "ppo"
+    reproduce._train_one(rc.train.replace(controller="ppo"), rc.seeds, ppo_dir, log.append)
+    aside = list((tmp_path / "runs").glob("ppo.superseded-*"))
+    assert len(aside) == 1 and (aside[0] / "metrics.npz").exists(), log
+    assert any("not valid JSON" in line and "moved it to" in line for line in log), log
+    assert (ppo_dir / "status.json").exists() and any("update 6/6" in line for line in log)
