@@ -185,10 +185,18 @@ def init_runner(c: Components, key) -> RunnerState:
     )
 
 
-def env_step(c: Components, runner: RunnerState, key) -> tuple[RunnerState, Transition]:
-    """One step of every platoon: act through the layer, step, identify online, store."""
+def env_step(
+    c: Components, runner: RunnerState, key, env_params=None
+) -> tuple[RunnerState, Transition]:
+    """One step of every platoon: act through the layer, step, identify online, store.
+
+    ``env_params`` defaults to ``runner.env_params``. :func:`update` passes them in
+    explicitly, so the rollout scan holds them as a loop constant rather than as carried
+    state (XLA can then hoist work on them out of the loop).
+    """
     config, B, p_axis = c.config, c.config.num_envs, _platoon_axis(c)
-    agent, env_params = runner.agent, runner.env_params
+    agent = runner.agent
+    env_params = runner.env_params if env_params is None else env_params
     k_act, k_env, k_si = jax.random.split(key, 3)
     sigma = jnp.exp(agent["log_std"])
     frozen = jax.lax.stop_gradient(agent)
@@ -320,8 +328,9 @@ def update(c: Components, runner: RunnerState) -> tuple[RunnerState, dict]:
     """One PPO update: a rollout of ``num_steps``, GAE, then :func:`sgd_epochs`."""
     T, B = c.config.num_steps, c.config.num_envs
     key, k_roll, k_perm = jax.random.split(runner.key, 3)
+    env_params = runner.env_params
     runner, traj = jax.lax.scan(
-        partial(env_step, c), runner, jax.random.split(k_roll, T)
+        lambda r, k: env_step(c, r, k, env_params), runner, jax.random.split(k_roll, T)
     )  # traj fields: (T, B, ...)
     adv, targets = gae(traj, c.config.gamma, c.config.gae_lambda)
     data = jax.tree.map(lambda x: x.reshape((T * B, *x.shape[2:])), (traj, adv, targets))
