@@ -27,6 +27,7 @@ from jaxplatoon.env import (
     observation,
     reset,
     reward_terms,
+    scenario_batch,
     scenario_params,
     step,
     step_env,

@@ -120,6 +120,13 @@ def scenario_params(params: EnvParams, disturbance: scenarios.Disturbance) -> En
     return params.replace(disturbance=disturbance, head_noise_std=_f32(0.0), init_noise=_f32(0.0))
 
 
+def scenario_batch(params: EnvParams, disturbances) -> EnvParams:
+    """:func:`scenario_params` of each disturbance, stacked on a leading scenario axis (for
+    one vmapped call over scenarios, e.g. ``simulate(..., batched_params=True)``)."""
+    each = [scenario_params(params, d) for d in disturbances]
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *each)
+
+
 def observation(state: EnvState, params: EnvParams) -> jax.Array:
     """Normalised deviations from equilibrium: ``(s_1..s_{n-1} - s*)/s*`` then ``(v - v*)/v*``.
 

@@ -8,9 +8,6 @@ the same way.
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-
 from jaxplatoon import env
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.io import markdown_table
@@ -37,9 +34,7 @@ def evaluate_controllers(
     scenarios = scenario_suite() if scenarios is None else scenarios
     base = env.make_params(platoon.replace(heterogeneous=False))
     dists = list(scenarios.values())
-    sp = env.scenario_params(base, dists[0])
-    sp = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(dists), *jnp.shape(x))), sp)
-    sp = sp.replace(disturbance=jax.tree.map(lambda *xs: jnp.stack(xs), *dists))
+    sp = env.scenario_batch(base, dists)
     out = {}
     for name, pol in controllers.items():
         res = {}

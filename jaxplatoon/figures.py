@@ -102,14 +102,14 @@ def reproduction_figures(out, *, curves, si, cases, regions, rc) -> list[str]:
     np.atleast_1d(axes)[0].set_title("Acceleration prediction on a held-out rollout")
     save(fig, "si_vs_rls.png")
 
+    from matplotlib.colors import ListedColormap
+
     mags, durs = np.asarray(rc.magnitudes), np.asarray(rc.durations)
     for region, title in (("S1", "HDV 1 decelerates"), ("S2", "HDV 3 accelerates")):
         base = np.asarray(regions["ppo"][region][0], bool)
         layer = np.asarray(regions["safe_rl_si"][region][0], bool)
         img = np.where(base, 2, np.where(layer, 1, 0)).T  # durations on the vertical axis
         fig, ax = plt.subplots(figsize=(5.5, 4.5))
-        from matplotlib.colors import ListedColormap
-
         ax.imshow(
             img,
             origin="lower",

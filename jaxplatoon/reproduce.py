@@ -19,6 +19,7 @@ and every seed for the numbers (mean and 95 % interval over seeds).
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import time
 from pathlib import Path
@@ -31,7 +32,7 @@ import numpy as np
 from jaxplatoon import analysis, env
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
-from jaxplatoon.io import atomic_write_text, machine, markdown_table
+from jaxplatoon.io import atomic_write_bytes, atomic_write_text, machine, markdown_table
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
 from jaxplatoon.ppo.train import make_trainer, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
@@ -156,10 +157,9 @@ def _train_one(config: TrainConfig, seeds: int, run_dir: Path, report) -> tuple:
         )
     metrics = {k: np.concatenate([np.asarray(r[k]) for r in rows], axis=1) for k in rows[0]}
     Checkpoints(run_dir / "checkpoints").save(done, runner)
-    buf = run_dir / "metrics.npz"
-    with open(buf.with_suffix(".tmp.npz"), "wb") as f:
-        np.savez(f, **metrics)
-    buf.with_suffix(".tmp.npz").replace(buf)
+    buf = io.BytesIO()
+    np.savez(buf, **metrics)
+    atomic_write_bytes(run_dir / "metrics.npz", buf.getvalue())
     wall = time.perf_counter() - t0
     atomic_write_text(status, json.dumps({"complete": True, "updates": done, "wall_s": wall}))
     metrics["wall_s"] = wall
@@ -182,14 +182,10 @@ def _per_seed(fn, runner, config: TrainConfig | None):
     return jax.jit(jax.vmap(one))(runner.agent, runner.si_state)
 
 
-def _stack(trees):
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
-
 def _case_studies(policies, rc: ReproduceConfig) -> dict:
     """Every controller in every case of :data:`CASES`: one vmapped call per controller."""
     base = env.make_params()
-    ps = _stack([env.scenario_params(base, d) for d in CASES.values()])
+    ps = env.scenario_batch(base, CASES.values())
     out = {}
     for name, (runner, cfg) in policies.items():
 
