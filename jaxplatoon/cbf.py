@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxplatoon.qp.arrow import ArrowQP
+
 
 @struct.dataclass
 class CBFGains:
@@ -158,25 +160,44 @@ def fallback_action(t: CBFTerms, infeasible, u) -> jax.Array:
     return jnp.where(infeasible, t.a_min, u)
 
 
-def qp_matrices(t: CBFTerms, u_rl, b=None):
-    """The generic QP ``(Q, q, G, h)`` in ``w = (u_safe, sigma)``, with m = 1 + n_f and
-    p = n_f + 4 rows (CAV, followers, feasibility, upper actuator, lower actuator)."""
+def arrow_form(t: CBFTerms, u_rl, b=None):
+    """The QP in ``w = (u_safe, sigma)`` as an arrowhead QP (:class:`jaxplatoon.qp.ArrowQP`):
+    ``min 1/2 q0 u_safe^2 + 1/2 sum_r d_r y_r^2 s.t. a_r u_safe + e_r y_r <= h_r``, one row
+    per constraint (CAV, followers..., feasibility, upper actuator, lower actuator), p =
+    n_f + 4. ``y_r`` is sigma_j on follower row j; the other rows touch only u_safe
+    (``e_r = 0``, a placeholder ``y_r`` with ``d_r = 1`` that stays 0)."""
     nf = t.c_followers.shape[-1]
     dtype = t.h_cav.dtype
     b = jnp.ones((nf,), dtype) if b is None else jnp.asarray(b, dtype)
-    m = 1 + nf
-    Q = jnp.diag(jnp.concatenate([jnp.full((1,), 2.0, dtype), 2.0 * b]))
-    q = jnp.zeros((m,), dtype)
     tau = t.tau
-    rows = [jnp.zeros((m,), dtype).at[0].set(tau)]  # tau u_safe <= tau (ub_cbf - u_rl)
-    rhs = [tau * (t.ub_cbf - u_rl)]
-    for j in range(nf):  # -tau u_safe - sigma_j <= c_j + tau u_rl
-        rows.append(jnp.zeros((m,), dtype).at[0].set(-tau).at[1 + j].set(-1.0))
-        rhs.append(t.c_followers[j] + tau * u_rl)
-    one = jnp.zeros((m,), dtype).at[0].set(1.0)
-    rows += [one, one, -one]
-    rhs += [t.ub_feas - u_rl, t.a_max - u_rl, u_rl - t.a_min]
-    return Q, q, jnp.stack(rows), jnp.stack(rhs)
+    one, zero = jnp.ones((1,), dtype), jnp.zeros((1,), dtype)
+    tau1 = tau * one
+    return ArrowQP(
+        q0=jnp.asarray(2.0, dtype),
+        d=jnp.concatenate([one, 2.0 * b, one, one, one]),
+        # tau u_safe <= tau (ub_cbf - u_rl);  -tau u_safe - sigma_j <= c_j + tau u_rl
+        a=jnp.concatenate([tau1, -tau * jnp.ones((nf,), dtype), one, one, -one]),
+        e=jnp.concatenate([zero, -jnp.ones((nf,), dtype), zero, zero, zero]),
+        h=jnp.concatenate(
+            [
+                (tau * (t.ub_cbf - u_rl))[None],
+                t.c_followers + tau * u_rl,
+                jnp.stack([t.ub_feas - u_rl, t.a_max - u_rl, u_rl - t.a_min]),
+            ]
+        ),
+    )
+
+
+def qp_matrices(t: CBFTerms, u_rl, b=None):
+    """The generic QP ``(Q, q, G, h)`` in ``w = (u_safe, sigma)``, with m = 1 + n_f and
+    p = n_f + 4 rows (CAV, followers, feasibility, upper actuator, lower actuator): the
+    dense form of :func:`arrow_form`."""
+    aq = arrow_form(t, u_rl, b)
+    nf = t.c_followers.shape[-1]
+    Q = jnp.diag(jnp.concatenate([aq.q0[None], aq.d[1 : 1 + nf]]))
+    rows = jnp.arange(aq.h.shape[-1])[:, None] == jnp.arange(1, 1 + nf)[None, :]
+    G = jnp.concatenate([aq.a[:, None], jnp.where(rows, aq.e[:, None], 0.0)], axis=1)
+    return Q, jnp.zeros((1 + nf,), Q.dtype), G, aq.h
 
 
 def slacks(t: CBFTerms, u) -> jax.Array:

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxplatoon import cbf
-from jaxplatoon.qp import solve_qp
+from jaxplatoon.qp import arrow, solve_qp
 
 FILTER_METHODS = ("ipm", "qpax", "exact")
 
@@ -45,7 +45,11 @@ def safety_filter(
       f_hat: estimated accelerations of the HDVs, (n,) (entries cav-1 and cav+1.. read).
       k: :class:`~jaxplatoon.cbf.CBFGains` (use :func:`jaxplatoon.cbf.gains` on theta_cbf).
       params: :class:`~jaxplatoon.env.EnvParams` (cav, tau, a_min, a_max).
-      method: "ipm" (default), "qpax" or "exact" (the structured closed form).
+      method: "ipm" (default: the structured interior-point method of
+        :mod:`jaxplatoon.qp.arrow` on the arrowhead form of the QP), "qpax" (the dense QP
+        through ``qpax``) or "exact" (the structured closed form).
+      **solver_options: for "ipm", ``max_iter``, ``tol``, ``unroll``, ``polish``; for
+        "qpax", the keywords of :func:`jaxplatoon.qp.solve_qp`.
       followers: False keeps only the CAV's own constraints (no follower CBFs).
 
     When the hard upper bounds (CAV CBF, feasibility, a_max) fall below ``a_min`` the QP is
@@ -82,6 +86,14 @@ def safety_filter(
     if method == "exact":
         u_qp = cbf.solve_exact(safe_terms, u_rl)
         w = jnp.concatenate([(u_qp - u_rl)[None], cbf.slacks(safe_terms, u_qp)])
+    elif method == "ipm":
+        nf = safe_terms.c_followers.shape[-1]
+        (du, y), status = arrow.solve(
+            cbf.arrow_form(safe_terms, u_rl), **_ipm_options(dtype, solver_options)
+        )
+        u_qp = u_rl + du
+        w = jnp.concatenate([du[None], y[1 : 1 + nf]])
+        converged, iterations = status.converged, status.iterations
     else:
         Q, q, G, h = cbf.qp_matrices(safe_terms, u_rl)
         w, status = solve_qp(Q, q, G, h, method=method, return_info=True, **solver_options)
@@ -102,6 +114,23 @@ def safety_filter(
         iterations=iterations,
     )
     return u, info
+
+
+def _ipm_options(dtype, options):
+    """The safety layer's IPM settings (:func:`jaxplatoon.qp.arrow.solve`): ``max_iter``
+    and ``tol`` (the CBF-QP's own defaults, :func:`jaxplatoon.qp.arrow.default_max_iter`),
+    ``unroll`` (1), ``polish`` (True) and ``finish_early`` (True)."""
+    options = dict(options)
+    out = {
+        "max_iter": int(options.pop("max_iter", arrow.default_max_iter(dtype))),
+        "tol": float(options.pop("tol", arrow.default_tol(dtype))),
+        "unroll": int(options.pop("unroll", 1)),
+        "polished": bool(options.pop("polish", True)),
+        "finish_early": bool(options.pop("finish_early", True)),
+    }
+    if options:
+        raise ValueError(f"unknown ipm options {sorted(options)}")
+    return out
 
 
 def init_theta(n_followers: int, dt=0.1) -> cbf.CBFParams:

@@ -90,3 +90,44 @@ def lapack_calls(lowered) -> list[str]:
             stack = [n for n in (names(ref[0]) if ref else []) if n and not n.endswith(".py")]
             calls.append(f"{m.group(1)} in @{func} ({stack[0] if stack else '?'})")
     return calls
+
+
+def harder_instances(t: cbf.CBFTerms, u, key):
+    """``(terms, u_rl)`` of :func:`random_cbf_instances` pushed towards the solvers' limits:
+    |u_rl| from 1e-2 to 1e3 times its draw, follower terms from 1e-2 to 1e2 times theirs,
+    and on half the lanes an interval [a_min, ub] only 1e-7 to 1 m/s^2 wide (a nearly
+    degenerate vertex)."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    n = u.shape[0]
+    u = u * 10.0 ** jax.random.uniform(k1, (n,), minval=-2.0, maxval=3.0)
+    c = t.c_followers * 10.0 ** jax.random.uniform(k2, (n, 1), minval=-2.0, maxval=2.0)
+    width = 10.0 ** jax.random.uniform(k3, (n,), minval=-7.0, maxval=0.0)
+    narrow = jax.random.bernoulli(k4, 0.5, (n,))
+    ub = jnp.where(narrow, t.a_min + width, t.ub_cbf)
+    return t._replace(c_followers=c, ub_cbf=ub), u
+
+
+def random_dense_qps(key, batch: int, m: int = 3, p: int = 6, dtype=jnp.float32):
+    """``batch`` strictly convex QPs ``(Q, q, G, h, x_star)`` with a known solution.
+
+    Each problem draws ``Q = A A' + 0.1 I``, rows G and a solution x*; a random number
+    (0 to m + 1) of rows are made exactly tight at x* (``h = G x*``), the rest get a
+    positive slack. The tight rows get multipliers ``lam >= 0``, a quarter of them 0
+    (weakly active), and ``q = -Q x* - G' lam``, so x* satisfies the KKT conditions. With
+    m + 1 tight rows the solution is a degenerate vertex (more active rows than variables).
+    """
+    ks = jax.random.split(key, 7)
+    A = jax.random.normal(ks[0], (batch, m, m), dtype)
+    Q = A @ jnp.swapaxes(A, 1, 2) + 0.1 * jnp.eye(m, dtype=dtype)
+    G = jax.random.normal(ks[1], (batch, p, m), dtype)
+    x_star = 2.0 * jax.random.normal(ks[2], (batch, m), dtype)
+    n_tight = jax.random.randint(ks[3], (batch, 1), 0, m + 2)
+    order = jnp.argsort(jax.random.uniform(ks[4], (batch, p)), axis=1)
+    tight = order < n_tight  # a random subset of n_tight rows
+    slack = jax.random.uniform(ks[5], (batch, p), dtype, 0.1, 2.0)
+    h = jnp.einsum("bpm,bm->bp", G, x_star) + jnp.where(tight, 0.0, slack)
+    k_lam, k_zero = jax.random.split(ks[6])
+    lam = jax.random.uniform(k_lam, (batch, p), dtype, 0.1, 3.0)
+    lam = jnp.where(tight & ~jax.random.bernoulli(k_zero, 0.25, (batch, p)), lam, 0.0)
+    q = -jnp.einsum("bij,bj->bi", Q, x_star) - jnp.einsum("bpm,bp->bm", G, lam)
+    return Q, q, G, h, x_star

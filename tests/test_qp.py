@@ -152,20 +152,6 @@ def test_generic_qp_gradients_match_finite_differences(polish):
                 )
 
 
-def _harder(t, u, key):
-    """Scale the instances towards the solver's limits: |u_rl| from 1e-2 to 1e3 times its
-    draw, follower terms from 1e-2 to 1e2 times theirs, and on half the lanes an interval
-    [a_min, ub] only 1e-7 to 1 m/s^2 wide (a nearly degenerate vertex)."""
-    k1, k2, k3, k4 = jax.random.split(key, 4)
-    n = u.shape[0]
-    u = u * 10.0 ** jax.random.uniform(k1, (n,), minval=-2.0, maxval=3.0)
-    c = t.c_followers * 10.0 ** jax.random.uniform(k2, (n, 1), minval=-2.0, maxval=2.0)
-    width = 10.0 ** jax.random.uniform(k3, (n,), minval=-7.0, maxval=0.0)
-    narrow = jax.random.bernoulli(k4, 0.5, (n,))
-    ub = jnp.where(narrow, t.a_min + width, t.ub_cbf)
-    return t._replace(c_followers=c, ub_cbf=ub), u
-
-
 def test_ipm_no_nan_on_hard_float32_instances():
     """Values and gradients finite on 100,000 float32 instances: the six generator kinds
     (infeasible lanes through the filter's surrogate) and the same pushed to extremes."""
@@ -181,7 +167,7 @@ def test_ipm_no_nan_on_hard_float32_instances():
     for i, hard in enumerate((False, True)):
         t, u, _ = testing.random_cbf_instances(jax.random.key(100 + i), 50_000)
         if hard:
-            t, u = _harder(t, u, jax.random.key(200))
+            t, u = testing.harder_instances(t, u, jax.random.key(200))
         assert np.isfinite(np.asarray(f(t, u))).all()
         gt, gu = grad_f(t, u)
         assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves((gt, gu)))

@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import flax.linen as nn
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import optax
 
@@ -71,7 +72,7 @@ class LearnedSIState(NamedTuple):
     """Weights, optimiser state and replay memory of one model."""
 
     weights: dict  # {"alpha": (3,), "mlp": flax variables of zeta}
-    opt_state: optax.OptState
+    opt_state: optax.OptState  # Adam's state on the raveled weights
     replay: Replay
     steps: jax.Array  # int32 observation steps so far
 
@@ -102,7 +103,7 @@ def init(key, cfg: LearnedSIConfig = LearnedSIConfig()) -> LearnedSIState:
     weights = {"alpha": jnp.full((3,), cfg.alpha_init, jnp.float32), "mlp": mlp}
     return LearnedSIState(
         weights=weights,
-        opt_state=_optimizer(cfg).init(weights),
+        opt_state=_optimizer(cfg).init(jax.flatten_util.ravel_pytree(weights)[0]),
         replay=replay_init(cfg.buffer, 4),
         steps=jnp.int32(0),
     )
@@ -123,12 +124,21 @@ def observe(state: LearnedSIState, x, y, mask=None) -> LearnedSIState:
 
 def update(key, state: LearnedSIState, cfg: LearnedSIConfig, s_star, v_star):
     """One Adam step on a minibatch from the buffer, every ``update_every`` steps, once the
-    buffer holds at least one batch. Returns ``(state, loss)``."""
+    buffer holds at least one batch. Returns ``(state, loss)``.
+
+    Adam runs on the weights raveled into one flat vector (its state ``mu``, ``nu`` flat
+    too): the same elementwise arithmetic as on the tree, in one kernel instead of one
+    per weight array.
+    """
     batch = replay_sample(key, state.replay, cfg.batch)
     x, y = batch[:, :3], batch[:, 3]
-    value, grads = jax.value_and_grad(loss)(state.weights, x, y, cfg, s_star, v_star)
-    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, state.weights)
-    weights = optax.apply_updates(state.weights, updates)
+    flat, unravel = jax.flatten_util.ravel_pytree(state.weights)
+
+    def flat_loss(flat):
+        return loss(unravel(flat), x, y, cfg, s_star, v_star)
+
+    value, grads = jax.value_and_grad(flat_loss)(flat)
+    updates, opt_state = _optimizer(cfg).update(grads, state.opt_state, flat)
     ready = (state.replay.count >= cfg.batch) & (state.steps % cfg.update_every == 0)
     ready = ready & jnp.isfinite(value)
 
@@ -136,7 +146,8 @@ def update(key, state: LearnedSIState, cfg: LearnedSIConfig, s_star, v_star):
         return jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
 
     new_state = state._replace(
-        weights=pick(weights, state.weights), opt_state=pick(opt_state, state.opt_state)
+        weights=unravel(jnp.where(ready, optax.apply_updates(flat, updates), flat)),
+        opt_state=pick(opt_state, state.opt_state),
     )
     return new_state, value
 

@@ -1,0 +1,407 @@
+"""An interior-point method for arrowhead QPs: the structure of the CBF-QP.
+
+Solves, for one shared scalar ``x`` and one private variable ``y_r`` per constraint row,
+``min 1/2 q0 x^2 + 1/2 sum_r d_r y_r^2  s.t.  a_r x + e_r y_r <= h_r  (r = 1..p)``
+with ``q0 > 0`` and ``d > 0``. A row with ``e_r = 0`` touches only ``x`` (its ``y_r`` is a
+placeholder that stays exactly 0). The safety layer's QP is of this form: ``x = u_safe``,
+``y_j = sigma_j`` on the follower rows (see :func:`jaxplatoon.cbf.arrow_form`).
+
+Layout: rows first. Row data are ``(p, ...)`` arrays and per-problem scalars ``(...)``,
+with any trailing batch axes, so each operation covers every constraint of every problem
+at once and a reduction over the rows is a sum of contiguous (batch,) vectors. Under
+``jax.vmap`` the solver loop moves the mapped axis behind the rows itself (a
+``jax.custom_batching.custom_vmap`` rule); it measured 2.8 times faster than the
+row-minor layout vmap would give.
+
+The Newton matrix ``Q + G' diag(w) G`` (``w = z / s``) is an arrowhead:
+``H_xx = q0 + sum a^2 w``, ``H_xr = a e w``, ``H_rr = d + e^2 w``. Eliminating the
+private variables leaves one scalar equation for ``dx``, with the Schur complement
+``q0 + sum a^2 w d / H_rr`` (a sum of positive terms, no cancellation), and one division
+per row for ``dy``. The method is Mehrotra's predictor-corrector, as in the generic
+:mod:`jaxplatoon.qp.ipm`: CVXOPT-style start, 95 % steps to the boundary, converged or
+failing lanes frozen, the lowest-residual iterate returned.
+
+Finishing: :func:`polish` solves the equality-constrained QP on the rows the IPM found
+active in closed form and keeps it where it is primal feasible with non-negative
+multipliers (refining the set twice otherwise). Its derivative is the exact active-set
+sensitivity, obtained by differentiating the closed form. Lanes where the polish is not
+valid keep the IPM iterate, differentiated through the KKT conditions at the solution in
+a ``jax.custom_vjp`` (paper eq. "derivative of KKT").
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxplatoon.qp.ipm import IPMInfo
+
+STEP_FRACTION = 0.95
+
+
+class ArrowQP(NamedTuple):
+    """The data of an arrowhead QP: ``q0`` (...), ``d, a, e, h`` (p, ...)."""
+
+    q0: jax.Array
+    d: jax.Array
+    a: jax.Array
+    e: jax.Array
+    h: jax.Array
+
+
+def _gx(qp, x, y):
+    """G [x; y], (p, ...)."""
+    return qp.a * x + qp.e * y
+
+
+def _gt(qp, v):
+    """G' v as (x part (...), y part (p, ...))."""
+    return jnp.sum(qp.a * v, 0), qp.e * v
+
+
+def _factor(qp, w):
+    """The arrowhead Newton matrix for weights w: ``(1 / H_rr, H_xr, 1 / Schur)``."""
+    inv_rr = 1.0 / (qp.d + qp.e * qp.e * w)
+    h_xr = qp.a * qp.e * w
+    schur = qp.q0 + jnp.sum(qp.a * qp.a * w * qp.d * inv_rr, 0)
+    return inv_rr, h_xr, 1.0 / schur
+
+
+def _arrow_solve(fac, rx, ry):
+    """Solve ``H [dx; dy] = [rx; ry]`` with the factors of :func:`_factor`."""
+    inv_rr, h_xr, inv_schur = fac
+    dx = (rx - jnp.sum(h_xr * ry * inv_rr, 0)) * inv_schur
+    return dx, (ry - h_xr * dx) * inv_rr
+
+
+def _step_ratio(v, dv):
+    """Per row, the largest alpha keeping v + alpha dv >= 0 (1 where dv >= 0)."""
+    return jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), 1.0)
+
+
+def _max_step(s, ds, z, dz):
+    """Largest alpha in (0, 1] keeping s + alpha ds >= 0 and z + alpha dz >= 0."""
+    ratio = jnp.minimum(_step_ratio(s, ds), _step_ratio(z, dz))
+    return jnp.minimum(1.0, jnp.min(ratio, 0))
+
+
+def _residuals(qp, x, y, s, z, scale):
+    """KKT residuals and the scaled residual; the latter is inf where s or z is not
+    positive (a point outside the interior)."""
+    gx_, gy_ = _gt(qp, z)
+    rx = qp.q0 * x + gx_
+    ry = qp.d * y + gy_
+    rz = _gx(qp, x, y) + s - qp.h
+    mu = jnp.mean(s * z, 0)
+    row = jnp.where((s > 0) & (z > 0), jnp.maximum(jnp.abs(ry), jnp.abs(rz)), jnp.inf)
+    r_inf = jnp.maximum(jnp.abs(rx), jnp.max(row, 0))
+    return (rx, ry, rz, mu), jnp.maximum(r_inf, mu) / scale
+
+
+class _State(NamedTuple):
+    it: tuple  # (x, y, s, z)
+    kkt: tuple  # (rx, ry, rz, mu) at it
+    res: jax.Array
+    best: tuple  # (x, y, s, z, res) of the lowest-residual iterate
+    k: jax.Array
+    done: jax.Array
+
+
+def _iteration(qp, scale, tol, st: _State) -> _State:
+    x, y, s, z = st.it
+    rx, ry, rz, mu = st.kkt
+    inv_s = 1.0 / s
+    fac = _factor(qp, z * inv_s)
+
+    def newton(rc):
+        # Z ds + S dz = -rc,  Q d(x,y) + G'dz = -(rx, ry),  G d(x,y) + ds = -rz
+        tx, ty = _gt(qp, (rc - z * rz) * inv_s)
+        dx, dy = _arrow_solve(fac, tx - rx, ty - ry)
+        ds = -rz - _gx(qp, dx, dy)
+        dz = (-rc - z * ds) * inv_s
+        return dx, dy, ds, dz
+
+    _, _, ds_a, dz_a = newton(s * z)  # predictor (affine scaling)
+    alpha_a = _max_step(s, ds_a, z, dz_a)
+    mu_aff = jnp.mean((s + alpha_a * ds_a) * (z + alpha_a * dz_a), 0)
+    sigma = jnp.clip(mu_aff / mu, 0.0, 1.0) ** 3
+    dx, dy, ds, dz = newton(s * z + ds_a * dz_a - sigma * mu)  # corrector
+    alpha = STEP_FRACTION * _max_step(s, ds, z, dz)
+    new = (x + alpha * dx, y + alpha * dy, s + alpha * ds, z + alpha * dz)
+    kkt_n, res_n = _residuals(qp, *new, scale)
+    ok = jnp.isfinite(res_n)
+    keep = st.done | ~ok  # frozen lanes: converged, or the step would leave the interior
+
+    def sel(n, o):
+        return jnp.where(keep, o, n)
+
+    it = jax.tree.map(sel, new, st.it)
+    kkt = jax.tree.map(sel, kkt_n, st.kkt)
+    res = jnp.where(keep, st.res, res_n)
+    better = res < st.best[-1]
+
+    def pick(n, o):
+        return jnp.where(better, n, o)
+
+    best = (*jax.tree.map(pick, it, st.best[:-1]), jnp.minimum(res, st.best[-1]))
+    done = st.done | ~ok | (res <= tol)
+    return _State(it, kkt, res, best, st.k + (~keep).astype(jnp.int32), done)
+
+
+def _initial_point(qp):
+    """CVXOPT-style start: the least-squares point of ``G [x; y] = h`` (w = 1), then s and
+    z shifted into the interior."""
+    x, y = _arrow_solve(_factor(qp, jnp.ones_like(qp.h)), *_gt(qp, qp.h))
+    s = qp.h - _gx(qp, x, y)
+
+    def shift(v):
+        lo = jnp.min(v, 0, keepdims=True)
+        return jnp.where(lo <= 0, v - lo + 1.0, v)
+
+    return x, y, shift(s), shift(-s)
+
+
+def _loop(qp: ArrowQP, max_iter: int, tol: float, unroll: int, finish_early: bool):
+    """The IPM and its polish on rows-first data, not differentiated: ``(x, y, s, z,
+    iterations, residual, active, polish_valid, x_polished, y_polished)``, the polished
+    point being the IPM's where the polish is not valid."""
+    scale = 1.0 + jnp.max(jnp.abs(qp.h), 0)
+    it = _initial_point(qp)
+    kkt, res = _residuals(qp, *it, scale)
+    st = _State(it, kkt, res, (*it, res), jnp.zeros(res.shape, jnp.int32), res <= tol)
+
+    def body(carry):
+        st, trips = carry
+        for _ in range(unroll):
+            st = _iteration(qp, scale, tol, st)
+        if finish_early:
+            _, valid = active_set(qp, st.best[3], st.best[2])
+            st = st._replace(done=st.done | valid)
+        return st, trips + 1
+
+    def cond(carry):
+        st, trips = carry
+        return jnp.any(~st.done) & (trips * unroll < max_iter)
+
+    st, _ = jax.lax.while_loop(cond, body, (st, jnp.int32(0)))
+    x, y, s, z, res = st.best  # the iterate with the lowest residual, usually the last
+    active, valid = active_set(qp, z, s)
+    xp, yp, _ = _equality_solution(qp, active)
+    return x, y, s, z, st.k, res, active, valid, jnp.where(valid, xp, x), jnp.where(valid, yp, y)
+
+
+@functools.cache
+def _vmappable_loop(max_iter: int, tol: float, unroll: int, finish_early: bool):
+    """:func:`_loop` whose ``vmap`` puts the mapped axis last (rows first, batch minor)."""
+
+    @jax.custom_batching.custom_vmap
+    def loop(qp):
+        return _loop(qp, max_iter, tol, unroll, finish_early)
+
+    @loop.def_vmap
+    def rule(axis_size, in_batched, qp):
+        def batch_last(v, batched):
+            if not batched:
+                return jnp.broadcast_to(v[..., None], (*v.shape, axis_size))
+            return jnp.moveaxis(v, 0, -1)
+
+        out = loop(ArrowQP(*map(batch_last, qp, in_batched[0])))
+        return tuple(jnp.moveaxis(v, -1, 0) for v in out), (True,) * len(out)
+
+    return loop
+
+
+def _run(qp, max_iter, tol, unroll, finish_early=False):
+    return _vmappable_loop(int(max_iter), float(tol), int(unroll), bool(finish_early))(
+        jax.tree.map(jax.lax.stop_gradient, qp)
+    )
+
+
+@jax.custom_vjp
+def kkt_point(qp: ArrowQP, x, y, z, s):
+    """``(x, y)``, an optimal point of ``qp`` with multipliers z and slacks s, unchanged;
+    its VJP is the sensitivity of that point to ``qp`` from the KKT conditions (zero for
+    the point itself)."""
+    del qp, z, s
+    return x, y
+
+
+def _kkt_fwd(qp, x, y, z, s):
+    return (x, y), (qp, x, y, z, s)
+
+
+def _kkt_bwd(res, cts):
+    """With ``H (ax, ay) = (gx, gy)`` and ``v = w * G (ax, ay)``: ``dL/dh = v``,
+    ``dL/dG = -(z a' + v [x; y]')``, ``dL/dQ = -(a [x; y]' + [x; y] a')/2``, read off at
+    the entries the arrowhead form keeps."""
+    qp, x, y, z, s = res
+    gx, gy = cts
+    tiny, eps = jnp.finfo(s.dtype).tiny, jnp.finfo(s.dtype).eps
+    w = jnp.minimum(z / jnp.maximum(s, tiny), 1.0 / eps**2)
+    ax, ay = _arrow_solve(_factor(qp, w), gx, gy)
+    v = w * _gx(qp, ax, ay)
+    grads = ArrowQP(q0=-ax * x, d=-ay * y, a=-(z * ax + v * x), e=-(z * ay + v * y), h=v)
+    zero = jax.tree.map(jnp.zeros_like, (x, y, z, s))
+    return (grads, *zero)
+
+
+kkt_point.defvjp(_kkt_fwd, _kkt_bwd)
+
+
+def arrow_ipm(qp: ArrowQP, max_iter: int = 10, tol: float = 1e-6, unroll: int = 2):
+    """Interior-point solution ``((x, y), IPMInfo)`` of an :class:`ArrowQP` (rows first,
+    any trailing batch axes; or one problem under ``vmap``), without the polish.
+    Differentiable in the QP data through ``(x, y)`` (:func:`kkt_point`)."""
+    x, y, s, z, k, res, *_ = _run(qp, max_iter, tol, unroll)
+    return kkt_point(qp, x, y, z, s), IPMInfo(res <= tol, k, res, z, s)
+
+
+def _equality_solution(qp: ArrowQP, active):
+    """The minimiser with the ``active`` rows held as equalities, in closed form, and its
+    multipliers: ``(x, y, lam)``. A shared-only active row (e = 0) fixes x: where several
+    are active, the one the unconstrained-in-x solution violates most; private rows give
+    ``y_r = (h_r - a_r x) / e_r``."""
+    private = qp.e != 0
+    e_safe = jnp.where(private, qp.e, 1.0)
+    on = active & private
+    coef = jnp.where(on, qp.d / (e_safe * e_safe), 0.0)
+    x_free = jnp.sum(coef * qp.a * qp.h, 0) / (qp.q0 + jnp.sum(coef * qp.a * qp.a, 0))
+    fixed = active & ~private
+    has_fixed = jnp.any(fixed, 0)
+    violation = (qp.a * x_free - qp.h) / jnp.where(private | (qp.a == 0), 1.0, jnp.abs(qp.a))
+    r = jnp.argmax(jnp.where(fixed, jax.lax.stop_gradient(violation), -jnp.inf), 0)
+    a_r = jnp.take_along_axis(qp.a, r[None], 0)[0]
+    h_r = jnp.take_along_axis(qp.h, r[None], 0)[0]
+    x = jnp.where(has_fixed, h_r / jnp.where(has_fixed, a_r, 1.0), x_free)
+    y = jnp.where(on, (qp.h - qp.a * x) / e_safe, 0.0)
+    lam_priv = jnp.where(on, -qp.d * y / e_safe, 0.0)
+    lam_r = -(qp.q0 * x + jnp.sum(qp.a * lam_priv, 0)) / jnp.where(has_fixed, a_r, 1.0)
+    at_r = jnp.arange(qp.h.shape[0]).reshape((-1,) + (1,) * r.ndim) == r
+    lam = jnp.where(at_r & has_fixed, lam_r, lam_priv)
+    return x, y, lam
+
+
+def active_set(qp: ArrowQP, z, s, refinements: int = 2):
+    """The polish's active set for an interior-point solution ``(z, s)``:
+    ``(active (p, ...), valid (...))``.
+
+    Starts from the rows the IPM found active (``z > s``), solves the equality-constrained
+    QP on them in closed form (:func:`_equality_solution`), and refines the set
+    ``refinements`` times (drop rows with a negative multiplier, add violated rows).
+    Valid when the solution on the final set is primal feasible and its multipliers are
+    non-negative to round-off. Not differentiated.
+    """
+    qp, z, s = jax.lax.stop_gradient((qp, z, s))
+    tol = 32 * jnp.finfo(qp.h.dtype).eps * (1.0 + jnp.max(jnp.abs(qp.h), 0))
+    active = z > s
+    for it in range(refinements + 1):
+        x, y, lam = _equality_solution(qp, active)
+        violated = _gx(qp, x, y) > qp.h + tol
+        negative = lam < -tol
+        ok = ~jnp.any(violated | negative, 0) & jnp.isfinite(x) & jnp.all(jnp.isfinite(y), 0)
+        if it < refinements:
+            active = jnp.where(ok, active, (active & ~negative) | violated)
+    return active, ok
+
+
+def polish(qp: ArrowQP, z, s):
+    """Active-set polish of an interior-point solution ``(z, s)``: ``((x, y), valid)``,
+    the exact solution on the rows of :func:`active_set`. Differentiable in ``qp`` with
+    the active set held fixed: the exact active-set sensitivity."""
+    active, valid = active_set(qp, z, s)
+    x, y, _ = _equality_solution(qp, active)
+    return (x, y), valid
+
+
+def default_tol(dtype) -> float:
+    """Scaled KKT tolerance on the CBF-QPs: 1e-6 in float32, 1e-12 in float64."""
+    return 1e-6 if jnp.dtype(dtype) == jnp.float32 else 1e-12
+
+
+def default_max_iter(dtype) -> int:
+    """Iteration cap on the CBF-QPs: 10 in float32, 12 in float64.
+
+    Under vmap a batch runs until its slowest lane stops, so the cap sets the cost. The
+    polish needs only the active set: on the test generator's CBF-QPs it is valid on
+    every instance after 5 iterations (99.98 % after 4), and the tests check the
+    accuracy that results.
+    """
+    return 10 if jnp.dtype(dtype) == jnp.float32 else 12
+
+
+def solve(
+    qp: ArrowQP,
+    *,
+    max_iter: int | None = None,
+    tol: float | None = None,
+    unroll: int = 1,
+    polished: bool = True,
+    finish_early: bool = True,
+):
+    """The IPM, then the polish where it is valid: ``((x, y), IPMInfo)``.
+
+    The forward pass is one call of the solver loop (IPM, active-set search and closed
+    form, all in the rows-first layout). The VJP is the closed form's on the final active
+    set where the polish is valid (the exact active-set sensitivity) and the KKT one
+    (:func:`kkt_point`) elsewhere.
+
+    Args:
+      qp: an :class:`ArrowQP`, rows first (``(p, ...)``; one problem under ``vmap``).
+      max_iter, tol: :func:`default_max_iter`, :func:`default_tol` of the dtype if None.
+      unroll: iterations per trip of the ``while_loop``.
+      polished: False returns the IPM's point (:func:`arrow_ipm`).
+      finish_early: after each trip, also stop the lanes whose polish is already valid
+        (its point is then the exact solution; the result is the same, sooner).
+
+    ``IPMInfo.converged`` is True where the residual met ``tol`` or the polish is valid.
+
+    Example:
+      >>> import jax.numpy as jnp
+      >>> from jaxplatoon.qp import arrow
+      >>> # min x^2 + sigma^2  s.t.  x <= 1 (no slack),  -x - sigma <= -3 (x + sigma >= 3)
+      >>> qp = arrow.ArrowQP(q0=jnp.float32(2.0), d=jnp.array([1.0, 2.0]),
+      ...                    a=jnp.array([1.0, -1.0]), e=jnp.array([0.0, -1.0]),
+      ...                    h=jnp.array([1.0, -3.0]))
+      >>> (x, y), info = arrow.solve(qp)
+      >>> round(float(x), 4), round(float(y[1]), 4), bool(info.converged)
+      (1.0, 2.0, True)
+    """
+    dtype = jnp.result_type(qp.h.dtype, jnp.float32)
+    max_iter = default_max_iter(dtype) if max_iter is None else max_iter
+    tol = default_tol(dtype) if tol is None else tol
+    if not polished:
+        return arrow_ipm(qp, max_iter, tol, unroll)
+    out = _run(qp, max_iter, tol, unroll, finish_early)
+    _, _, s, z, k, res, _, valid, _, _ = out
+    return _polished(qp, out), IPMInfo((res <= tol) | valid, k, res, z, s)
+
+
+@jax.custom_vjp
+def _polished(qp, out):
+    return out[-2], out[-1]
+
+
+def _polished_fwd(qp, out):
+    return (out[-2], out[-1]), (qp, out)
+
+
+def _polished_bwd(res, cts):
+    qp, (x, y, s, z, _, _, active, valid, _, _) = res
+    _, vjp_pol = jax.vjp(lambda qp: _equality_solution(qp, active)[:2], qp)
+    _, vjp_kkt = jax.vjp(lambda qp: kkt_point(qp, x, y, z, s), qp)
+    (g_pol,), (g_kkt,) = vjp_pol(cts), vjp_kkt(cts)
+    grads = jax.tree.map(lambda p, k: jnp.where(valid, p, k), g_pol, g_kkt)
+    return grads, jax.tree.map(_zero_cotangent, res[1])
+
+
+def _zero_cotangent(v):
+    if jnp.issubdtype(v.dtype, jnp.inexact):
+        return jnp.zeros_like(v)
+    return np.zeros(v.shape, jax.dtypes.float0)
+
+
+_polished.defvjp(_polished_fwd, _polished_bwd)
