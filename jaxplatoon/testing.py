@@ -131,3 +131,46 @@ def random_dense_qps(key, batch: int, m: int = 3, p: int = 6, dtype=jnp.float32)
     lam = jnp.where(tight & ~jax.random.bernoulli(k_zero, 0.25, (batch, p)), lam, 0.0)
     q = -jnp.einsum("bij,bj->bi", Q, x_star) - jnp.einsum("bpm,bp->bm", G, lam)
     return Q, q, G, h, x_star
+
+
+def dense_qp_oracle(Q, q, G, h):
+    """The exact solution of small batched QPs ``min 1/2 x'Qx + q'x s.t. G x <= h`` by
+    enumerating active sets in float64 NumPy (an oracle independent of the solvers).
+
+    Every set of at most m rows is tried: the KKT system ``[Q G_A'; G_A 0]`` is solved and
+    scored by its largest violation of the other KKT conditions (``G x <= h``,
+    ``lam >= 0``). With Q positive definite the solution is unique and is the candidate of
+    least violation (round-off, about 1e-15); at a degenerate vertex several sets give the
+    same point. Returns ``(x (B, m), violation (B,), cond (B,))``, cond the condition
+    number of the selected KKT matrix (how far float32 round-off can move the solution).
+    """
+    import itertools
+
+    import numpy as np
+
+    Q, q, G, h = (np.asarray(a, np.float64) for a in (Q, q, G, h))
+    B, p, m = G.shape
+    best = np.full((B,), np.inf)
+    x_best = np.full((B, m), np.nan)
+    cond_best = np.full((B,), np.inf)
+    for k in range(m + 1):
+        for rows in itertools.combinations(range(p), k):
+            rows = list(rows)
+            K = np.zeros((B, m + k, m + k))
+            K[:, :m, :m] = Q
+            K[:, :m, m:] = np.swapaxes(G[:, rows], 1, 2)
+            K[:, m:, :m] = G[:, rows]
+            rhs = np.concatenate([-q, h[:, rows]], axis=1)
+            cond = np.linalg.cond(K)
+            singular = cond > 1e12
+            K[singular] = np.eye(m + k)
+            sol = np.linalg.solve(K, rhs[..., None])[..., 0]
+            x, lam = sol[:, :m], sol[:, m:]
+            primal = np.max(np.einsum("bpm,bm->bp", G, x) - h, axis=1, initial=0.0)
+            dual = np.max(-lam, axis=1, initial=0.0)
+            viol = np.where(singular, np.inf, np.maximum(primal, dual))
+            better = viol < best
+            best = np.where(better, viol, best)
+            x_best[better] = x[better]
+            cond_best = np.where(better, cond, cond_best)
+    return x_best, best, cond_best

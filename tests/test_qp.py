@@ -108,6 +108,47 @@ def test_ipm_satisfies_kkt_on_random_dense_qps():
         assert float(info.converged.mean()) > 0.99  # the polish finishes the rest
 
 
+@pytest.fixture(scope="module")
+def dense_qps():
+    """3,000 random strictly convex QPs (3 variables, 6 rows) with tight rows and degenerate
+    vertices, and the enumeration oracle's solutions of them in float64 and of their
+    float32 roundings."""
+    with jax.enable_x64(True):
+        Q, q, G, h, x_star = testing.random_dense_qps(jax.random.key(11), 3000, dtype=jnp.float64)
+        data64 = [np.asarray(a) for a in (Q, q, G, h)]
+    data32 = [a.astype(np.float32) for a in data64]
+    oracle64, viol64, _ = testing.dense_qp_oracle(*data64)
+    oracle32, _, _ = testing.dense_qp_oracle(*data32)
+    np.testing.assert_allclose(oracle64, np.asarray(x_star), atol=1e-9)  # the oracle is right
+    assert viol64.max() < 1e-12
+    return data64, data32, oracle64, oracle32
+
+
+def _rel_err(x, oracle):
+    return np.abs(np.asarray(x, np.float64) - oracle).max(1) / (1 + np.abs(oracle).max(1))
+
+
+def test_generic_defaults_solve_generic_and_degenerate_qps(dense_qps):
+    """At its default settings the generic solver reaches 1e-8 relative error in float64 on
+    every problem, degenerate vertices included, and 1e-4 in float32 on all but at most one
+    in a thousand (a nearly degenerate vertex where float32 round-off of G x cannot tell two
+    active sets apart), never worse than 1e-3."""
+    data64, data32, oracle64, oracle32 = dense_qps
+    solve = jax.jit(jax.vmap(lambda *a: solve_qp(*a)))
+    with jax.enable_x64(True):
+        err64 = _rel_err(solve(*map(jnp.asarray, data64)), oracle64)
+    err32 = _rel_err(solve(*map(jnp.asarray, data32)), oracle32)
+    assert err64.max() <= 1e-8, err64.max()
+    assert np.mean(err32 > 1e-4) <= 1e-3 and err32.max() <= 1e-3, (
+        np.sum(err32 > 1e-4),
+        err32.max(),
+    )
+    degenerate = (np.abs(data64[3] - np.einsum("bpm,bm->bp", data64[2], oracle64)) < 1e-9).sum(
+        1
+    ) > 3
+    assert degenerate.sum() > 100  # the set holds many degenerate vertices
+
+
 def _fd(f, x, eps):
     return (f(x + eps) - f(x - eps)) / (2 * eps)
 

@@ -39,7 +39,7 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
       method: "ipm" or "qpax".
       return_info: also return the solver status (``IPMInfo`` for "ipm"); the status is
         not differentiated, the primal stays differentiable.
-      **options: "ipm": ``max_iter`` (10 float32 / 12 float64), ``tol`` (1e-6 float32 /
+      **options: "ipm": ``max_iter`` (20), ``tol`` (1e-6 float32 /
         1e-12 float64), ``unroll`` (2 iterations per loop trip), ``polish`` (True: finish
         with the exact active-set solution where it is valid, see
         :func:`jaxplatoon.qp.ipm.polish`);

@@ -244,39 +244,89 @@ def _active_solve(A, La, active, rhs, sweeps=3):
     return y
 
 
-def _equality_qp(Qe, qe, Ge, he, active, eps):
+def _equality_qp(Qe, qe, Ge, he, active, eps, refinements=2):
     """Solve ``min 1/2 x'Qx + q'x s.t. G_i x = h_i (i active)`` by the range-space method
-    ``(G_A Q^-1 G_A') lam = -h_A - G_A Q^-1 q``, ``x = -Q^-1 (q + G_A' lam)``."""
+    ``(G_A Q^-1 G_A') lam = -h_A - G_A Q^-1 q``, ``x = -Q^-1 (q + G_A' lam)``, then
+    ``refinements`` rounds of iterative refinement on the KKT residuals
+    ``(Q x + q + G_A' lam, G_A x - h_A)`` with the same factors (the range-space matrix
+    squares the conditioning of the active rows; refinement recovers the lost digits)."""
     m, p = len(qe), len(he)
     Lq, qinv_gt, A, La = _range_space(Qe, Ge, active, eps)
-    qinv_q = _cho_solve(Lq, qe)
-    rhs = [-he[i] - sum(Ge[i][k] * qinv_q[k] for k in range(m)) for i in range(p)]
-    lam = _active_solve(A, La, active, rhs)
-    x = [-(qinv_q[k] + sum(qinv_gt[r][k] * lam[r] for r in range(p))) for k in range(m)]
+
+    def solve(r_x, r_h):
+        """``[Q G_A'; G_A 0] [x; lam] = [-r_x; r_h]`` (lam = 0 off the active set)."""
+        qinv_r = _cho_solve(Lq, r_x)
+        rhs = [-r_h[i] - sum(Ge[i][k] * qinv_r[k] for k in range(m)) for i in range(p)]
+        lam = _active_solve(A, La, active, rhs)
+        return [-(qinv_r[k] + sum(qinv_gt[r][k] * lam[r] for r in range(p))) for k in range(m)], lam
+
+    x, lam = solve(qe, he)
+    for _ in range(refinements):
+        lam_a = [jnp.where(active[i], lam[i], 0.0) for i in range(p)]
+        r_x = [a + b + c for a, b, c in zip(_matvec(Qe, x), qe, _rmatvec(Ge, lam_a), strict=True)]
+        r_h = [
+            jnp.where(active[i], g - hh, 0.0)
+            for i, (g, hh) in enumerate(zip(_matvec(Ge, x), he, strict=True))
+        ]
+        dx, dlam = solve(r_x, [-r for r in r_h])
+        x = [a + b for a, b in zip(x, dx, strict=True)]
+        lam = [a + b for a, b in zip(lam, dlam, strict=True)]
     return x, lam
 
 
+def _top(score, keep, k):
+    """``keep`` restricted to its (at most) k rows of largest ``score`` (ties: lower index)."""
+    p = len(score)
+    rank = [
+        sum(
+            (keep[j] & ((score[j] > score[i]) | ((score[j] == score[i]) & (j < i)))).astype(
+                jnp.int32
+            )
+            for j in range(p)
+            if j != i
+        )
+        for i in range(p)
+    ]
+    return [keep[i] & (rank[i] < k) for i in range(p)]
+
+
 def _polish(Q, q, G, h, z, s, refinements):
+    """The active-set search behind :func:`polish`.
+
+    At most m rows are held active. At a degenerate vertex more than m rows are tight; in
+    float32 their planes no longer meet in one point, and the equality-constrained QP on
+    all of them has no exact solution. So the start keeps the m rows of largest ``z / s``
+    among those with ``z > s`` (a weakly active row has z and s vanishing together), and a
+    refinement adds the violated rows, drops those with a negative multiplier, and then
+    keeps the violated rows first and the largest multipliers after them. A result counts
+    as valid only if it also meets its active rows as equalities to round-off: the
+    range-space solve squares the conditioning of an ill-conditioned vertex, and then the
+    interior-point iterate is the better answer.
+    """
     m, p = q.shape[-1], h.shape[-1]
     eps = jnp.finfo(q.dtype).eps
     Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
     qe, he = [q[i] for i in range(m)], [h[i] for i in range(p)]
     scale = 1.0 + jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(h)))
     tol = 32 * eps * scale
-    active = [z[i] > s[i] for i in range(p)]
+    ratio = [z[i] / jnp.maximum(s[i], jnp.finfo(s.dtype).tiny) for i in range(p)]
+    active = _top(ratio, [z[i] > s[i] for i in range(p)], m)
     for it in range(refinements + 1):
         x, lam = _equality_qp(Qe, qe, Ge, he, active, eps)
         gx = _matvec(Ge, x)
         violated = [gx[i] > he[i] + tol for i in range(p)]
         negative = [lam[i] < -tol for i in range(p)]
+        off_plane = [active[i] & (jnp.abs(gx[i] - he[i]) > tol) for i in range(p)]
         ok = functools.reduce(
-            jnp.logical_and, [~v for v in violated] + [~n for n in negative]
+            jnp.logical_and,
+            [~v for v in violated] + [~n for n in negative] + [~o for o in off_plane],
         ) & functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in x])
         if it < refinements:
-            active = [
-                jnp.where(ok, a, (a & ~n) | v)
-                for a, n, v in zip(active, negative, violated, strict=True)
-            ]
+            big = jnp.finfo(q.dtype).max
+            score = [jnp.where(v, big, lam[i]) for i, v in enumerate(violated)]
+            keep = [(a & ~n) | v for a, n, v in zip(active, negative, violated, strict=True)]
+            new = _top(score, keep, m)
+            active = [jnp.where(ok, a, b) for a, b in zip(active, new, strict=True)]
     return jnp.stack(x), ok, jnp.stack(lam), jnp.stack(active)
 
 
@@ -332,13 +382,17 @@ def default_tol(dtype) -> float:
 
 
 def default_max_iter(dtype) -> int:
-    """Iteration cap: 10 in float32, 12 in float64.
+    """Iteration cap of the generic solver: 20 (float32 and float64).
 
-    Under vmap a batch runs until its slowest lane stops, so the cap sets the cost. The
-    polish needs only the active set, which 10 float32 iterations identify on the CBF-QPs
-    (the tests check the accuracy that results).
+    Under vmap a batch runs until its slowest lane stops, so the cap sets the cost. On
+    random strictly convex QPs with tight and degenerate vertices
+    (:func:`jaxplatoon.testing.random_dense_qps`) 10 float32 iterations left one problem
+    in 1,500 beyond 1e-4 relative error; 20 reach it on all of them, and 1e-8 in float64.
+    The safety layer's structured solver has its own cap
+    (:func:`jaxplatoon.qp.arrow.default_max_iter`).
     """
-    return 10 if jnp.dtype(dtype) == jnp.float32 else 12
+    del dtype
+    return 20
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
