@@ -1,10 +1,17 @@
-"""CBF-QP solves per second: the project's IPM, the exact structured solution, and qpax.
+"""CBF-QP solves per second: the project's IPMs, the exact structured solution, and qpax.
+
+Methods: ``ipm`` (the safety layer's structured arrowhead IPM, :mod:`jaxplatoon.qp.arrow`),
+``ipm-dense`` (the generic dense IPM, ``qp.solve_qp``, at the same iteration cap: the
+safety layer's solver before the structured one), ``exact`` (the closed form) and qpax
+with its explicit (``qpax-e``) and implicit (``qpax-i``) backends.
 
 For each batch size, dtype and method: QPs per second for the forward solve and for the
-forward plus backward pass (gradient of sum(u) with respect to every QP input), the IPM's
-mean iteration count and converged fraction, and the largest error of the executed
-action u = u_rl + w[0] against the float64 exact oracle. Ratios are to the best qpax
-configuration measured in the same run at the same batch and dtype.
+forward plus backward pass (gradient of sum(u) with respect to every QP input), the IPMs'
+mean iteration count and converged fraction, the fused kernels per interior-point
+iteration in the compiled HLO (the while loop's body, divided by the iterations per trip),
+and the largest error of the executed action u = u_rl + w[0] against the float64 exact
+oracle. Ratios are to the best qpax configuration measured in the same run at the same
+batch and dtype.
 
 Instances: :func:`jaxplatoon.testing.random_cbf_instances` (n = 5, 3 variables, 6
 constraints; plausible and adversarial states, infeasible ones replaced by the filter's
@@ -16,6 +23,7 @@ Run: ``python benchmarks/qp_throughput.py`` (``make bench``); ``--quick`` for a 
 from __future__ import annotations
 
 import argparse
+import re
 
 import jax
 import jax.numpy as jnp
@@ -25,46 +33,60 @@ from _common import machine, save, timeit
 jax.config.update("jax_enable_x64", True)
 
 from jaxplatoon import cbf, testing  # noqa: E402
-from jaxplatoon.qp import solve_qp  # noqa: E402
+from jaxplatoon.qp import arrow, solve_qp  # noqa: E402
 
 
 def surrogate(t):
     return cbf.feasible_surrogate(t)[0]
 
 
-def qp_inputs(t, u):
-    return jax.vmap(lambda t, u: cbf.qp_matrices(surrogate(t), u))(t, u)
+def _u(method, **kw):
+    """The executed action u(terms, u_rl) by ``method``."""
+    if method == "exact":
+        return lambda t, u: cbf.solve_exact(surrogate(t), u)
+    if method == "ipm":
+        return lambda t, u: u + arrow.solve(cbf.arrow_form(surrogate(t), u))[0][0]
+
+    def dense(t, u):
+        Q, q, G, h = cbf.qp_matrices(surrogate(t), u)
+        if method == "ipm-dense":
+            return u + solve_qp(Q, q, G, h, max_iter=arrow.default_max_iter(u.dtype))[0]
+        return u + solve_qp(Q, q, G, h, method="qpax", backend=method[-1])[0]
+
+    return dense
 
 
 def forward_fn(method):
-    if method == "exact":
-        return jax.jit(jax.vmap(lambda t, u: cbf.solve_exact(surrogate(t), u)))
-    kw = {} if method == "ipm" else {"backend": method[-1]}
-    name = "ipm" if method == "ipm" else "qpax"
-
-    def one(Q, q, G, h, u):
-        return u + solve_qp(Q, q, G, h, method=name, **kw)[0]
-
-    return jax.jit(jax.vmap(one))
+    return jax.jit(jax.vmap(_u(method)))
 
 
 def backward_fn(method):
-    if method == "exact":
-        f = lambda t, u: cbf.solve_exact(surrogate(t), u)  # noqa: E731
-        return jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1))))
-    kw = {} if method == "ipm" else {"backend": method[-1]}
-    name = "ipm" if method == "ipm" else "qpax"
-
-    def one(Q, q, G, h, u):
-        return u + solve_qp(Q, q, G, h, method=name, **kw)[0]
-
-    return jax.jit(jax.vmap(jax.grad(one, argnums=(0, 1, 2, 3, 4))))
+    return jax.jit(jax.vmap(jax.grad(_u(method), argnums=(0, 1))))
 
 
-def ipm_status(Q, q, G, h):
-    f = jax.jit(jax.vmap(lambda *a: solve_qp(*a, return_info=True)[1]))
-    info = f(Q, q, G, h)
-    return float(info.iterations.mean()), float(info.converged.mean())
+def ipm_status(method, t, u):
+    def info(t, u):
+        if method == "ipm":
+            return arrow.solve(cbf.arrow_form(surrogate(t), u))[1]
+        Q, q, G, h = cbf.qp_matrices(surrogate(t), u)
+        return solve_qp(Q, q, G, h, max_iter=arrow.default_max_iter(u.dtype), return_info=True)[1]
+
+    out = jax.jit(jax.vmap(info))(t, u)
+    return float(out.iterations.mean()), float(out.converged.mean())
+
+
+def fusions_per_iteration(fn, *args, iterations_per_trip: int) -> float:
+    """Fused kernels in the body of the compiled program's largest while loop (the IPM's),
+    per interior-point iteration."""
+    text = fn.lower(*args).compile().as_text()
+    bodies = re.findall(r"while\(.*?body=%?([\w.\-]+)", text)
+    counts = []
+    for body in bodies:
+        start = re.search(rf"\n%?{re.escape(body)} ", text)
+        if start:
+            comp = text[start.start() : text.index("\n}", start.start())]
+            counts.append(comp.count(" fusion("))
+    return max(counts) / iterations_per_trip
 
 
 def main():
@@ -73,7 +95,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="batches 1,4096 only")
     args = ap.parse_args()
     batches = [1, 4096] if args.quick else [int(b) for b in args.batches.split(",")]
-    methods = ["ipm", "exact", "qpax-e", "qpax-i"]
+    methods = ["ipm", "ipm-dense", "exact", "qpax-e", "qpax-i"]
     meta = machine()
     rows = []
     for dtype in (jnp.float32, jnp.float64):
@@ -85,11 +107,10 @@ def main():
             # oracle on exactly the rounded data
             t_r = jax.tree.map(lambda a: a.astype(jnp.float64), t)
             oracle = np.asarray(forward_fn("exact")(t_r, u.astype(jnp.float64)))
-            Q, q, G, h = qp_inputs(t, u)
             block = []
             for method in methods:
                 fwd, bwd = forward_fn(method), backward_fn(method)
-                fargs = (t, u) if method == "exact" else (Q, q, G, h, u)
+                fargs = (t, u)
                 c_f, t_f = timeit(fwd, *fargs, repeats=2, min_time=0.1)
                 c_b, t_b = timeit(bwd, *fargs, repeats=2, min_time=0.1)
                 x = np.asarray(fwd(*fargs), np.float64)
@@ -105,8 +126,13 @@ def main():
                     "grad_nan": int(sum(int((~np.isfinite(np.asarray(g))).sum()) for g in grads)),
                     "compile_s": c_f + c_b,
                 }
-                if method == "ipm":
-                    row["iterations"], row["converged"] = ipm_status(Q, q, G, h)
+                if method.startswith("ipm"):
+                    row["iterations"], row["converged"] = ipm_status(method, t, u)
+                    # the structured loop runs one iteration per trip, the dense one two
+                    per_trip = 1 if method == "ipm" else 2
+                    row["fusions_per_iteration"] = fusions_per_iteration(
+                        fwd, *fargs, iterations_per_trip=per_trip
+                    )
                 block.append(row)
                 print(
                     f"{dname} B={B} {method}: {row['fwd_qp_per_s']:.3g} QP/s fwd, "
@@ -132,15 +158,19 @@ def main():
             "fwd_bwd_ratio_to_best_qpax",
             "iterations",
             "converged",
+            "fusions_per_iteration",
             "max_err_u",
             "grad_nan",
             "compile_s",
         ],
         notes=(
-            "CBF-QPs with n = 5 (3 variables, 6 constraints). max_err_u: |u - u*| against the "
-            "float64 exact solution of the same (rounded) data. qpax-e / qpax-i: qpax 0.1.4 "
-            "explicit / implicit backend. Ratios to the best qpax configuration at the same "
-            "batch and dtype, measured in this run."
+            "CBF-QPs with n = 5 (3 variables, 6 constraints). ipm: the structured arrowhead "
+            "IPM (the safety layer's default); ipm-dense: the generic dense IPM at the same "
+            "iteration cap. max_err_u: |u - u*| against the float64 exact solution of the "
+            "same (rounded) data. fusions_per_iteration: fused kernels in the IPM loop's "
+            "compiled body per iteration (the structured body also holds its early-finish "
+            "check). qpax-e / qpax-i: qpax 0.1.4 explicit / implicit backend. Ratios to the "
+            "best qpax configuration at the same batch and dtype, measured in this run."
         ),
     )
 

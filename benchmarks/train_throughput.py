@@ -64,6 +64,7 @@ def bench(controller: str, seeds: int, qp: str, updates: int | None):
         "env_steps_per_s": rate,
         "ratio_to_authors": rate / AUTHORS_STEPS_PER_S[controller],
         "paper_budget_s": budget,
+        "s_per_seed_budget": budget / seeds,
         "extrapolated": n_chunks * chunk < cfg.num_updates,
         "compile_s": compile_s,
     }
@@ -107,13 +108,15 @@ def write(meta, rows):
             "env_steps_per_s",
             "ratio_to_authors",
             "paper_budget_s",
+            "s_per_seed_budget",
             "extrapolated",
             "compile_s",
         ],
         notes=(
             "Paper preset: 4 platoons x 512 steps per update, 10 epochs, minibatch 64; "
-            "paper_budget_s = seconds to 200,000 environment steps per seed (compile "
-            "excluded), extrapolated from updates_run of the 97 updates where marked. "
+            "paper_budget_s = seconds to 200,000 environment steps for every seed of the run "
+            "(compile excluded), s_per_seed_budget the same divided by the seeds; "
+            "extrapolated from updates_run of the 97 updates where marked. "
             "ratio_to_authors: against the authors' PyTorch figures quoted in the spec (30 "
             "steps/s with safety layer and SI, 1,600 without), not measured here."
         ),
