@@ -161,7 +161,7 @@ def fallback_action(t: CBFTerms, infeasible, u) -> jax.Array:
 
 
 def arrow_form(t: CBFTerms, u_rl, b=None):
-    """The QP in ``w = (u_safe, sigma)`` as an arrowhead QP (:class:`jaxplatoon.qp.ArrowQP`):
+    """The QP in ``w = (u_safe, sigma)`` as an arrowhead QP (:class:`jaxplatoon.qp.arrow.ArrowQP`):
     ``min 1/2 q0 u_safe^2 + 1/2 sum_r d_r y_r^2 s.t. a_r u_safe + e_r y_r <= h_r``, one row
     per constraint (CAV, followers..., feasibility, upper actuator, lower actuator), p =
     n_f + 4. ``y_r`` is sigma_j on follower row j; the other rows touch only u_safe

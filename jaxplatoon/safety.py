@@ -48,8 +48,9 @@ def safety_filter(
       method: "ipm" (default: the structured interior-point method of
         :mod:`jaxplatoon.qp.arrow` on the arrowhead form of the QP), "qpax" (the dense QP
         through ``qpax``) or "exact" (the structured closed form).
-      **solver_options: for "ipm", ``max_iter``, ``tol``, ``unroll``, ``polish``; for
-        "qpax", the keywords of :func:`jaxplatoon.qp.solve_qp`.
+      **solver_options: for "ipm", ``max_iter``, ``tol``, ``unroll``, ``polish`` and
+        ``finish_early`` (see :func:`jaxplatoon.qp.arrow.solve`); for "qpax", the keywords
+        of :func:`jaxplatoon.qp.solve_qp`.
       followers: False keeps only the CAV's own constraints (no follower CBFs).
 
     When the hard upper bounds (CAV CBF, feasibility, a_max) fall below ``a_min`` the QP is

@@ -9,6 +9,9 @@ float32 and float64, differentiable with respect to Q, q, G and h.
   must be asked for: on CBF-QPs it returned a wrong u (off by up to 5.3 m/s^2) on about
   1.7 % of instances, and in float32 NaN gradients on some.
 
+The safety layer solves its CBF-QP with the structured interior-point method of
+:mod:`jaxplatoon.qp.arrow` (the arrowhead form, :func:`jaxplatoon.cbf.arrow_form`); the
+generic solver here is the general small-QP solver and the second opinion in the tests.
 The structured closed-form solution of the CBF-QP lives in :mod:`jaxplatoon.cbf`.
 """
 
