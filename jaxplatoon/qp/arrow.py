@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxplatoon.qp.ipm import IPMInfo
+from jaxplatoon.qp.ipm import IPMInfo, default_tol  # the same KKT tolerance as the dense IPM
 
 STEP_FRACTION = 0.95
 
@@ -252,10 +252,19 @@ def _kkt_bwd(res, cts):
 kkt_point.defvjp(_kkt_fwd, _kkt_bwd)
 
 
-def arrow_ipm(qp: ArrowQP, max_iter: int = 10, tol: float = 1e-6, unroll: int = 2):
+def _limits(qp: ArrowQP, max_iter, tol):
+    """``(max_iter, tol)``, the dtype's defaults where None."""
+    dtype = jnp.result_type(qp.h.dtype, jnp.float32)
+    max_iter = default_max_iter(dtype) if max_iter is None else max_iter
+    return max_iter, default_tol(dtype) if tol is None else tol
+
+
+def arrow_ipm(qp: ArrowQP, max_iter: int | None = None, tol: float | None = None, unroll=1):
     """Interior-point solution ``((x, y), IPMInfo)`` of an :class:`ArrowQP` (rows first,
     any trailing batch axes; or one problem under ``vmap``), without the polish.
-    Differentiable in the QP data through ``(x, y)`` (:func:`kkt_point`)."""
+    Differentiable in the QP data through ``(x, y)`` (:func:`kkt_point`). ``max_iter`` and
+    ``tol`` default as in :func:`solve`."""
+    max_iter, tol = _limits(qp, max_iter, tol)
     x, y, s, z, k, res, *_ = _run(qp, max_iter, tol, unroll)
     return kkt_point(qp, x, y, z, s), IPMInfo(res <= tol, k, res, z, s)
 
@@ -317,11 +326,6 @@ def polish(qp: ArrowQP, z, s):
     return (x, y), valid
 
 
-def default_tol(dtype) -> float:
-    """Scaled KKT tolerance on the CBF-QPs: 1e-6 in float32, 1e-12 in float64."""
-    return 1e-6 if jnp.dtype(dtype) == jnp.float32 else 1e-12
-
-
 def default_max_iter(dtype) -> int:
     """Iteration cap on the CBF-QPs: 10 in float32, 12 in float64.
 
@@ -370,9 +374,7 @@ def solve(
       >>> round(float(x), 4), round(float(y[1]), 4), bool(info.converged)
       (1.0, 2.0, True)
     """
-    dtype = jnp.result_type(qp.h.dtype, jnp.float32)
-    max_iter = default_max_iter(dtype) if max_iter is None else max_iter
-    tol = default_tol(dtype) if tol is None else tol
+    max_iter, tol = _limits(qp, max_iter, tol)
     if not polished:
         return arrow_ipm(qp, max_iter, tol, unroll)
     out = _run(qp, max_iter, tol, unroll, finish_early)
