@@ -43,7 +43,8 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
       return_info: also return the solver status (``IPMInfo`` for "ipm"); the status is
         not differentiated, the primal stays differentiable.
       **options: "ipm": ``max_iter`` (20), ``tol`` (1e-6 float32 /
-        1e-12 float64), ``unroll`` (2 iterations per loop trip), ``polish`` (True: finish
+        1e-12 float64), ``unroll`` (1 iteration per loop trip; more
+        unrolled iterations compile longer and were no faster), ``polish`` (True: finish
         with the exact active-set solution where it is valid, see
         :func:`jaxplatoon.qp.ipm.polish`);
         "qpax": ``backend`` ("i", the default here, or "e": see the warning above) and the
@@ -63,7 +64,7 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
         Q, q, G, h = (a.astype(dtype) for a in (Q, q, G, h))
         max_iter = int(options.pop("max_iter", default_max_iter(dtype)))
         tol = float(options.pop("tol", default_tol(dtype)))
-        unroll = int(options.pop("unroll", 2))
+        unroll = int(options.pop("unroll", 1))
         polish_on = bool(options.pop("polish", True))
         if options:
             raise ValueError(f"unknown ipm options {sorted(options)}")
