@@ -237,36 +237,57 @@ STAT_KEYS = (
 )
 
 
+def _population_params(pc: PlatoonConfig, episodes: int) -> env.EnvParams:
+    """One EnvParams per episode (leading axis): a draw of drivers each with
+    ``heterogeneous``, the same drivers repeated otherwise."""
+    if pc.heterogeneous:
+        return jax.vmap(lambda k: env.make_params(pc, key=k))(
+            jax.random.split(jax.random.key(11), episodes)
+        )
+    return jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (episodes, *jnp.shape(x))), env.make_params(pc)
+    )
+
+
 def _statistics(policies, rc: ReproduceConfig) -> dict:
     """Per controller and driver population, each statistic per seed (mean over that
-    seed's episodes of the training scenario)."""
+    seed's episodes of the training scenario).
+
+    Populations with the same car-following model differ only in data, so they share one
+    vmapped call (one compilation) per controller; the OVM populations are one call, IDM
+    another."""
     B = rc.stats_episodes_per_seed
-    out = {}
+    groups: dict[str, list[str]] = {}
     for pop, pc in POPULATIONS.items():
-        if pc.heterogeneous:
-            params = jax.vmap(lambda k, pc=pc: env.make_params(pc, key=k))(
-                jax.random.split(jax.random.key(11), B)
-            )
-            p_axis = 0
-        else:
-            params, p_axis = env.make_params(pc), None
+        groups.setdefault(pc.model, []).append(pop)
+    out = {}
+    for pops in groups.values():
+        params = jax.tree.map(
+            lambda *xs: jnp.stack(xs), *(_population_params(POPULATIONS[q], B) for q in pops)
+        )  # (population, episode, ...)
         for name, (runner, cfg) in policies.items():
 
-            def stats(pol, params=params, p_axis=p_axis):
+            def stats(pol, params=params):
                 def episode(ep_key, p):
                     traj = rollout(pol, ep_key, p, p.episode_steps)
                     m = episode_metrics(traj, p)
                     return {key: jnp.asarray(m.get(key, 0.0), jnp.float32) for key in STAT_KEYS}
 
-                keys = jax.random.split(jax.random.key(5), B)
-                per_ep = jax.vmap(episode, in_axes=(0, p_axis))(keys, params)
-                return jax.tree.map(jnp.mean, per_ep)
+                def population(p):
+                    keys = jax.random.split(jax.random.key(5), B)
+                    return jax.tree.map(jnp.mean, jax.vmap(episode)(keys, p))
+
+                return jax.vmap(population)(params)
 
             # trained on the paper's drivers: other populations test transfer (the shared
             # SI state keeps adapting only in training, so it is frozen here)
-            res = _per_seed(stats, runner, cfg)
-            out.setdefault(name, {})[pop] = {k: np.asarray(v).tolist() for k, v in res.items()}
-    return out
+            res = _per_seed(stats, runner, cfg)  # (seed, population)
+            for i, pop in enumerate(pops):
+                out.setdefault(name, {})[pop] = {
+                    k: np.asarray(v)[:, i].tolist() for k, v in res.items()
+                }
+    # the order of POPULATIONS, whatever the grouping
+    return {name: {pop: per[pop] for pop in POPULATIONS} for name, per in out.items()}
 
 
 def _si_comparison(rc: ReproduceConfig) -> dict:
