@@ -76,6 +76,12 @@ def safety_region(
 
     ``params`` is one scenario (head noise off: :func:`jaxplatoon.env.scenario_params`);
     every cell runs from the same key, so cells differ only in their disturbance.
+
+    This is the authors' cell (``SafeRegion.py``, ``test_safe``): from equilibrium, the
+    head at constant speed, a cell is unsafe when some spacing becomes negative within 400
+    steps; the window's first half accelerates, the second holds (``ovm.py``). They test
+    ``spacing < 0`` and we ``<= 0`` (:func:`collision_step`), which differ only on a set
+    of measure zero.
     """
     T = params.episode_steps if steps is None else int(steps)
     M, D = jnp.meshgrid(jnp.asarray(magnitudes), jnp.asarray(durations), indexing="ij")
