@@ -26,7 +26,9 @@ active in closed form and keeps it where it is primal feasible with non-negative
 multipliers (refining the set twice otherwise). Its derivative is the exact active-set
 sensitivity, obtained by differentiating the closed form. Lanes where the polish is not
 valid keep the IPM iterate, differentiated through the KKT conditions at the solution in
-a ``jax.custom_vjp`` (paper eq. "derivative of KKT").
+a ``jax.custom_vjp`` (paper eq. "derivative of KKT"). With ``finish_early`` the search
+runs after every trip of the loop, and the last trip's result is the answer: it is not
+searched again after the loop.
 """
 
 from __future__ import annotations
@@ -175,22 +177,30 @@ def _loop(qp: ArrowQP, max_iter: int, tol: float, unroll: int, finish_early: boo
     st = _State(it, kkt, res, (*it, res), jnp.zeros(res.shape, jnp.int32), res <= tol)
 
     def body(carry):
-        st, trips = carry
+        st, trips, _ = carry
         for _ in range(unroll):
             st = _iteration(qp, scale, tol, st)
+        found = _search(qp, st.best[3], st.best[2]) if finish_early else ()
         if finish_early:
-            _, valid = active_set(qp, st.best[3], st.best[2])
-            st = st._replace(done=st.done | valid)
-        return st, trips + 1
+            st = st._replace(done=st.done | found[1])
+        return st, trips + 1, found
 
     def cond(carry):
-        st, trips = carry
+        st, trips, _ = carry
         return jnp.any(~st.done) & (trips * unroll < max_iter)
 
-    st, _ = jax.lax.while_loop(cond, body, (st, jnp.int32(0)))
+    if finish_early:
+        # the search of the last trip is on the final best iterate (a frozen lane's best
+        # does not move), so it is carried out of the loop instead of run again after it;
+        # before any trip: the IPM's own rows and no valid polish
+        z0, s0 = st.best[3], st.best[2]
+        x0, y0 = st.best[0], st.best[1]
+        found = (z0 > s0, jnp.zeros(res.shape, bool), x0, y0)
+    else:
+        found = ()
+    st, _, found = jax.lax.while_loop(cond, body, (st, jnp.int32(0), found))
     x, y, s, z, res = st.best  # the iterate with the lowest residual, usually the last
-    active, valid = active_set(qp, z, s)
-    xp, yp, _ = _equality_solution(qp, active)
+    active, valid, xp, yp = found if finish_early else _search(qp, z, s)
     return x, y, s, z, st.k, res, active, valid, jnp.where(valid, xp, x), jnp.where(valid, yp, y)
 
 
@@ -294,16 +304,9 @@ def _equality_solution(qp: ArrowQP, active):
     return x, y, lam
 
 
-def active_set(qp: ArrowQP, z, s, refinements: int = 2):
-    """The polish's active set for an interior-point solution ``(z, s)``:
-    ``(active (p, ...), valid (...))``.
-
-    Starts from the rows the IPM found active (``z > s``), solves the equality-constrained
-    QP on them in closed form (:func:`_equality_solution`), and refines the set
-    ``refinements`` times (drop rows with a negative multiplier, add violated rows).
-    Valid when the solution on the final set is primal feasible and its multipliers are
-    non-negative to round-off. Not differentiated.
-    """
+def _search(qp: ArrowQP, z, s, refinements: int = 2):
+    """:func:`active_set` with the closed-form point on the final set:
+    ``(active, valid, x, y)``."""
     qp, z, s = jax.lax.stop_gradient((qp, z, s))
     tol = 32 * jnp.finfo(qp.h.dtype).eps * (1.0 + jnp.max(jnp.abs(qp.h), 0))
     active = z > s
@@ -314,7 +317,21 @@ def active_set(qp: ArrowQP, z, s, refinements: int = 2):
         ok = ~jnp.any(violated | negative, 0) & jnp.isfinite(x) & jnp.all(jnp.isfinite(y), 0)
         if it < refinements:
             active = jnp.where(ok, active, (active & ~negative) | violated)
-    return active, ok
+    # x, y were solved on the final set (the last trip does not change it)
+    return active, ok, x, y
+
+
+def active_set(qp: ArrowQP, z, s, refinements: int = 2):
+    """The polish's active set for an interior-point solution ``(z, s)``:
+    ``(active (p, ...), valid (...))``.
+
+    Starts from the rows the IPM found active (``z > s``), solves the equality-constrained
+    QP on them in closed form (:func:`_equality_solution`), and refines the set
+    ``refinements`` times (drop rows with a negative multiplier, add violated rows).
+    Valid when the solution on the final set is primal feasible and its multipliers are
+    non-negative to round-off. Not differentiated.
+    """
+    return _search(qp, z, s, refinements)[:2]
 
 
 def polish(qp: ArrowQP, z, s):
