@@ -1,12 +1,20 @@
-"""Command line: ``python -m jaxplatoon train|evaluate|si-eval ...``.
+"""Command line: ``python -m jaxplatoon train|evaluate|si-eval|reproduce ...``.
 
 Bad options give a one-line message on stderr and exit code 2.
+
+Compiled programs are kept in JAX's persistent compilation cache, so a second run of the
+same graphs (a resumed run, another seed or run directory, the evaluation at the end, a
+second ``make reproduce``) loads them instead of compiling again. The folder is
+``$JAX_COMPILATION_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/jaxplatoon/xla`` (default
+``~/.cache/jaxplatoon/xla``); ``--no-compile-cache`` turns it off. A cached executable is
+the same binary XLA would build, so results do not change.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 from pathlib import Path
 
@@ -44,6 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="dump every thread's Python stack to stderr each SECONDS, "
         "to see where a run that seems stuck is waiting",
+    )
+    p.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not keep compiled programs in the CLI's cache folder between runs "
+        "(JAX_COMPILATION_CACHE_DIR, where set, still applies)",
     )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     t = sub.add_parser(
@@ -320,8 +334,30 @@ class _Watchdog:
         self._thread.join()
 
 
+def compile_cache_dir() -> Path | None:
+    """Where the CLI keeps compiled programs: None where ``JAX_COMPILATION_CACHE_DIR`` is
+    set (JAX then uses it as it is), else ``$XDG_CACHE_HOME/jaxplatoon/xla``."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "jaxplatoon" / "xla"
+
+
+def _use_compile_cache() -> None:
+    import jax
+
+    folder = compile_cache_dir()
+    if folder is not None:
+        jax.config.update("jax_compilation_cache_dir", str(folder))
+    if not os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        # programs that compile in under a second are cheaper to compile than to look up
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if not args.no_compile_cache:
+        _use_compile_cache()
     if args.watchdog is not None and not args.watchdog > 0:
         return _error(f"--watchdog must be > 0 seconds, got {args.watchdog}")
     watchdog = _Watchdog(args.watchdog) if args.watchdog is not None else contextlib.nullcontext()

@@ -2,6 +2,7 @@
 training, determinism, resume, and vmapped seeds."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -434,15 +435,21 @@ def test_the_end_of_a_run_through_the_cli(tmp_path, capsys, monkeypatch):
     again = run("train", *tiny)
     assert "is complete" in again and "# Evaluation" in again
     assert run("evaluate", "--run-dir", "run").count("| safe_rl |") == 5
-    # the watchdog dumps every thread's stack while a command runs, and the command completes
+    # the watchdog dumps every thread's stack while a command runs, and the command completes;
+    # with no JAX_COMPILATION_CACHE_DIR the CLI keeps its compiled programs in its own folder
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     r = subprocess.run(
         [sys.executable, "-m", "jaxplatoon", "--watchdog", "2", "evaluate", "--controller", "zero"],
         capture_output=True,
         text=True,
         cwd=tmp_path,
+        env=env,
     )
     assert r.returncode == 0 and r.stdout.count("| zero |") == 5, r.stderr[-2000:]
     assert "most recent call first" in r.stderr and "File " in r.stderr
+    cached = [f for f in (tmp_path / "xdg" / "jaxplatoon" / "xla").rglob("*") if f.is_file()]
+    assert cached, "the CLI wrote no compiled program to its cache folder"
     out = run("si-eval", "--steps", "30", "--platoons", "2", "--out", "si", "--drivers", "idm")
     rows = json.loads((tmp_path / "si" / "si_mse.json").read_text())
     assert [r["estimator"] for r in rows] == ["learned", "rls"]
