@@ -1,14 +1,16 @@
-"""Where one paper-preset update spends its time: each piece compiled and timed on its own.
+"""Where one training update spends its time: each piece compiled and timed on its own.
 
-The pieces of ``ppo.train.update`` for safe_rl_si (4 platoons, 512 rollout steps, 10 epochs
-of 32 minibatches of 64): the rollout (both QP passes, the environment, the SI Adam step
-every environment step), the rollout without the SI step, the SI step alone (512 Adam steps
-on batch 256 for each identified vehicle), the minibatch epochs (the QP forward and
+The pieces of ``ppo.train.update`` for safe_rl_si (paper preset: 4 platoons, 512 rollout
+steps, 10 epochs of 32 minibatches of 64; ``--preset fast``: 64 platoons, 128 steps): the
+rollout (both QP passes, the environment, the SI Adam step
+every environment step), the rollout without the SI step, the SI step alone (one Adam step
+per rollout step on batch 256 for each identified vehicle), the minibatch epochs (the QP forward and
 backward through the loss) and the whole update; the QP pieces again with the exact
 closed form instead of the IPM, so the IPM's share is their difference. Each row: compile
 seconds and the best of three runs.
 
-Run: ``python benchmarks/update_profile.py [--qp ipm]``.
+Run: ``python benchmarks/update_profile.py [--qp ipm] [--preset paper|fast]``; the paper
+preset's table is ``update_profile``, another preset's ``update_profile_<preset>``.
 """
 
 from __future__ import annotations
@@ -42,8 +44,9 @@ def timed(fn, *args):
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--qp", default="ipm")
+    ap.add_argument("--preset", default="paper", choices=sorted(PRESETS))
     args = ap.parse_args()
-    cfg = PRESETS["paper"].replace(controller="safe_rl_si", qp_method=args.qp)
+    cfg = PRESETS[args.preset].replace(controller="safe_rl_si", qp_method=args.qp)
     c = T.components(cfg)
     c_exact = c._replace(safe_action=safety.make_safe_action("exact"))
     no_si = c.estimator._replace(observe=lambda key, state, x, y, mask: (state, None))
@@ -74,12 +77,13 @@ def main():
             c, r.agent, r.opt_state, d, r.env_params, jax.random.key(2)
         )
 
+    n_mb = cfg.update_epochs * cfg.num_minibatches
     pieces = [
-        ("rollout, 512 steps", rollout(c), (runner,)),
+        (f"rollout, {T_} steps", rollout(c), (runner,)),
         ("rollout without the SI step", rollout(c_no_si), (runner,)),
         ("rollout with the exact QP", rollout(c_exact), (runner,)),
-        ("SI step alone, 512 Adam steps", si_steps, (runner,)),
-        ("minibatch epochs, 320 steps", epochs(c), (runner, data)),
+        (f"SI step alone, {T_} Adam steps", si_steps, (runner,)),
+        (f"minibatch epochs, {n_mb} steps", epochs(c), (runner, data)),
         ("minibatch epochs with the exact QP", epochs(c_exact), (runner, data)),
         ("whole update", partial(T.update, c), (runner,)),
     ]
@@ -91,14 +95,16 @@ def main():
     whole = rows[-1]["run_ms"]
     for r in rows:
         r["share_of_update"] = r["run_ms"] / whole
+    mb = T_ * B // cfg.num_minibatches
     save(
-        "update_profile",
+        "update_profile" if args.preset == "paper" else f"update_profile_{args.preset}",
         machine(),
         rows,
         ["piece", "run_ms", "share_of_update", "compile_s"],
         notes=(
-            f"safe_rl_si, paper preset, qp={args.qp}: one update = 512 rollout steps of 4 "
-            "platoons, then 10 epochs x 32 minibatches of 64. Pieces overlap (the rollout "
+            f"safe_rl_si, {args.preset} preset, qp={args.qp}: one update = {T_} rollout "
+            f"steps of {B} platoons, then {cfg.update_epochs} epochs x "
+            f"{cfg.num_minibatches} minibatches of {mb}. Pieces overlap (the rollout "
             "holds the SI step); the IPM's share is a piece minus its exact-QP twin."
         ),
     )
