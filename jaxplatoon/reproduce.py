@@ -34,7 +34,7 @@ from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
 from jaxplatoon.io import atomic_write_bytes, atomic_write_text, machine, markdown_table
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
-from jaxplatoon.ppo.train import make_trainer, trained_policy
+from jaxplatoon.ppo.train import make_chunk, make_trainer, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
 from jaxplatoon.scenarios import brake_ahead, surge_behind
@@ -138,15 +138,12 @@ def _train_one(config: TrainConfig, seeds: int, run_dir: Path, report) -> tuple:
     run_dir.mkdir(parents=True)
     write_config(run_dir, config, seeds)  # "seed" records the number of seeds here
 
-    def chunk(runner, n):
-        return jax.lax.scan(lambda r, _: update(r), runner, None, n)
-
-    chunk = jax.jit(jax.vmap(chunk, in_axes=(0, None)), static_argnums=1)
+    chunk = jax.jit(jax.vmap(make_chunk(update, config.updates_per_chunk), in_axes=(0, None)))
     runner, rows, done, t0 = like, [], 0, time.perf_counter()
     while done < config.num_updates:
         n = min(config.updates_per_chunk, config.num_updates - done)
         runner, m = chunk(runner, n)
-        rows.append(jax.device_get(m))
+        rows.append({k: v[:, :n] for k, v in jax.device_get(m).items()})
         done += n
         steps = done * config.batch_size * seeds
         ret = np.asarray(rows[-1]["mean_return"])[np.asarray(rows[-1]["episodes"]) > 0]

@@ -232,6 +232,25 @@ def test_vmapped_safe_rl_si_seeds_do_not_interact():
     assert float(np.max(np.asarray(ma["ratio_first_max_dev"])[:, 0])) <= 1e-5
 
 
+def test_a_short_last_chunk_reuses_the_compiled_chunk():
+    """``make_chunk``: 1 update through the 3-update program equals the first of 3, its
+    unused metric rows are zero, and the one program served both (no second compile)."""
+    cfg = SMALL.replace(controller="ppo", num_envs=4, num_steps=16, update_epochs=1)
+    init, update = make_trainer(cfg)
+    chunk = jax.jit(ppo_train.make_chunk(update, 3))
+    runner = jax.jit(init)(jax.random.key(0))
+    r3, m3 = chunk(runner, 3)
+    r1, m1 = chunk(runner, 1)
+    assert chunk._cache_size() == 1
+    r_ref, m_ref = jax.jit(update)(runner)
+    assert _leaves_equal(r1.agent, r_ref.agent) and not _leaves_equal(r1.agent, r3.agent)
+    for k, v in m1.items():
+        np.testing.assert_array_equal(np.asarray(v)[0], np.asarray(m_ref[k]), err_msg=k)
+        np.testing.assert_array_equal(np.asarray(v)[0], np.asarray(m3[k])[0], err_msg=k)
+        assert not np.asarray(v)[1:].any(), k
+    assert [int(u) for u in m3["update"]] == [1, 2, 3]
+
+
 def test_resume_equals_uninterrupted(tmp_path):
     cfg = SMALL.replace(total_timesteps=16 * 64 * 6)
     full, rows_full = train_run(

@@ -27,7 +27,7 @@ import numpy as np
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.checkpoint import Checkpoints, read_config, write_config
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.train import make_trainer, trained_policy
+from jaxplatoon.ppo.train import make_chunk, make_trainer, trained_policy
 
 
 def _to_py(tree) -> dict:
@@ -67,11 +67,7 @@ def train_run(
         write_config(run_dir, config, seed)
 
     init, update = make_trainer(config)
-
-    def run_chunk(runner, n):
-        return jax.lax.scan(lambda r, _: update(r), runner, None, n)
-
-    run_chunk = jax.jit(run_chunk, static_argnums=1)
+    run_chunk = jax.jit(make_chunk(update, config.updates_per_chunk))
     ckpts = Checkpoints(run_dir / "checkpoints")
     runner = jax.jit(init)(jax.random.key(seed))
     metrics_path = run_dir / "metrics.jsonl"
@@ -93,7 +89,7 @@ def train_run(
         n = min(config.updates_per_chunk, total - done_updates)
         t0 = time.perf_counter()
         runner, m = run_chunk(runner, n)
-        m = jax.device_get(m)
+        m = jax.device_get(m)  # rows n onwards of a short last chunk are unused
         dt = time.perf_counter() - t0
         new_rows = [_to_py({k: v[i] for k, v in m.items()}) for i in range(n)]
         for r in new_rows:

@@ -352,6 +352,29 @@ def make_trainer(config: TrainConfig):
     return partial(init_runner, c), partial(update, c)
 
 
+def make_chunk(update, size: int):
+    """``chunk(runner, n) -> (runner, metrics)``: ``n <= size`` updates in one compiled
+    program whatever ``n`` is (it is traced, the loop bound of a ``fori_loop``); the
+    metrics have ``size`` rows, rows ``n`` onwards zero. The last, shorter chunk of a run
+    (97 paper-preset updates in chunks of 8 leave one) then reuses the program of the
+    others instead of compiling its own."""
+
+    update = jax.jit(update)  # traced once: eval_shape's trace is reused by the loop body
+
+    def chunk(runner, n):
+        like = jax.eval_shape(update, runner)[1]
+        rows = jax.tree.map(lambda x: jnp.zeros((size, *x.shape), x.dtype), like)
+
+        def body(i, carry):
+            runner, rows = carry
+            runner, m = update(runner)
+            return runner, jax.tree.map(lambda buf, x: buf.at[i].set(x), rows, m)
+
+        return jax.lax.fori_loop(0, n, body, (runner, rows))
+
+    return chunk
+
+
 def make_train(config: TrainConfig):
     """A pure ``train(key) -> (RunnerState, metrics)``: :func:`make_trainer`'s update scanned
     ``num_updates`` times. ``jax.jit(jax.vmap(train))(keys)`` trains several seeds."""
