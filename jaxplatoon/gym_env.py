@@ -1,0 +1,236 @@
+"""Gymnasium adapters for the platoon environment (optional extra: ``pip install
+'jaxplatoon[gym]'``).
+
+- :class:`PlatoonEnv`: one platoon as a ``gymnasium.Env``: Box spaces, seeding through
+  ``reset(seed=...)``, and ``render()`` (``render_mode="rgb_array"``) drawing the platoon.
+- :class:`PlatoonVectorEnv`: B platoons as a ``gymnasium.vector.VectorEnv`` whose reset
+  and step are each one jitted, vmapped call. Finished platoons reset in the same step
+  (``metadata["autoreset_mode"]`` is ``SAME_STEP``): ``info["final_obs"]`` (B, 2n - 1)
+  holds the observation before the reset where ``info["_final_obs"]`` is True.
+- :class:`SafetyFilter`: the CBF-QP safety layer as a ``gymnasium.ActionWrapper`` around
+  :class:`PlatoonEnv`: the agent's action is the RL command ``u_rl`` and the platoon
+  receives the filtered ``u``.
+
+The dynamics, reward and termination are :mod:`jaxplatoon.env`'s (``step_env`` for the
+single environment, where Gymnasium resets; ``step`` with auto-reset for the vector one).
+Observations are float32 NumPy arrays, the action the CAV's acceleration in m/s^2.
+
+Example:
+  >>> from jaxplatoon.gym_env import PlatoonEnv
+  >>> env = PlatoonEnv()
+  >>> obs, info = env.reset(seed=0)
+  >>> obs.shape, env.action_space.shape
+  ((9,), (1,))
+  >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from jaxplatoon import env as platoon_env
+from jaxplatoon import safety
+
+_reset = jax.jit(platoon_env.reset)
+_step = jax.jit(platoon_env.step_env)
+
+
+def _spaces(params: platoon_env.EnvParams):
+    n = params.n
+    obs = spaces.Box(-np.inf, np.inf, (2 * n - 1,), np.float32)
+    lo, hi = float(np.min(params.a_min)), float(np.max(params.a_max))
+    return obs, spaces.Box(lo, hi, (1,), np.float32)
+
+
+def _seed_key(rng: np.random.Generator) -> jax.Array:
+    return jax.random.key(int(rng.integers(0, 2**31 - 1)))
+
+
+def _info(info: dict) -> dict:
+    return {k: np.asarray(v) for k, v in info.items()}
+
+
+class PlatoonEnv(gym.Env):
+    """One mixed platoon: observation (2n - 1,) normalised deviations, action (1,) the
+    CAV's acceleration in [a_min, a_max] m/s^2, reward and termination as in
+    :func:`jaxplatoon.env.step_env`.
+
+    Args:
+      params: :class:`jaxplatoon.env.EnvParams` (default: the training scenario); a test
+        scenario from :func:`jaxplatoon.env.scenario_params` works too.
+      render_mode: None or "rgb_array".
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, params: platoon_env.EnvParams | None = None, render_mode=None):
+        self.params = platoon_env.make_params() if params is None else params
+        if np.ndim(self.params.dt) != 0:
+            raise ValueError("PlatoonEnv takes one platoon's EnvParams (no batch axis)")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.observation_space, self.action_space = _spaces(self.params)
+        self.render_mode = render_mode
+        self.state: platoon_env.EnvState | None = None
+        self._key = None
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._key, k = jax.random.split(_seed_key(self.np_random))
+        obs, self.state = _reset(k, self.params)
+        return np.asarray(obs, np.float32), {}
+
+    def step(self, action):
+        if self.state is None:
+            raise RuntimeError("PlatoonEnv.step called before reset()")
+        u = np.asarray(action, np.float32).reshape(-1)
+        if u.size != 1:
+            raise ValueError(f"the action is one acceleration, got shape {np.shape(action)}")
+        self._key, k = jax.random.split(self._key)
+        obs, self.state, reward, term, trunc, info = _step(
+            k, self.state, jnp.float32(u[0]), self.params
+        )
+        return np.asarray(obs, np.float32), float(reward), bool(term), bool(trunc), _info(info)
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self.state is None:
+            return None
+        return draw_platoon(np.asarray(self.state.s), np.asarray(self.state.v), self.params.cav)
+
+
+def draw_platoon(s, v, cav: int, width: int = 640, height: int = 160) -> np.ndarray:
+    """An RGB image (height, width, 3) of the platoon: the head at the right, each vehicle
+    a box placed by the spacings, the CAV in red, speeds written above."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    x = -np.concatenate([[0.0], np.cumsum(s[1:])])  # front bumpers, head at 0
+    fig = Figure(figsize=(width / 100, height / 100), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.02, 0.25, 0.96, 0.6))
+    length = 4.5
+    for i, (xi, vi) in enumerate(zip(x, v, strict=True)):
+        color = "tab:red" if i == cav else "tab:blue"
+        ax.add_patch(_box(xi - length, length, color))
+        ax.text(xi - length / 2, 1.3, f"{vi:.1f}", ha="center", fontsize=7)
+    ax.set_xlim(x.min() - 2 * length, 2 * length)
+    ax.set_ylim(-1.0, 2.2)
+    ax.set_yticks([])
+    ax.set_xlabel("position relative to the head (m); speeds in m/s", fontsize=7)
+    ax.tick_params(labelsize=7)
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def _box(x0, length, color):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((x0, 0.0), length, 1.0, color=color)
+
+
+class PlatoonVectorEnv(VectorEnv):
+    """``num_envs`` platoons stepped together: ``reset`` and ``step`` are each one jitted,
+    vmapped call of :func:`jaxplatoon.env.reset` / :func:`jaxplatoon.env.step` (auto-reset
+    in the same step).
+
+    Args:
+      num_envs: platoons.
+      params: EnvParams shared by all platoons, or with a leading (num_envs,) axis (e.g.
+        heterogeneous drivers, ``jax.vmap(make_params)``) when ``batched_params``.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(
+        self, num_envs: int, params: platoon_env.EnvParams | None = None, batched_params=False
+    ):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        self.params = platoon_env.make_params() if params is None else params
+        p_axis = 0 if batched_params else None
+        if batched_params and np.shape(self.params.dt) != (self.num_envs,):
+            raise ValueError(
+                f"batched params need a leading axis of num_envs = {self.num_envs}, "
+                f"got dt of shape {np.shape(self.params.dt)}"
+            )
+        one = jax.tree.map(lambda x: x[0], self.params) if batched_params else self.params
+        self.single_observation_space, self.single_action_space = _spaces(one)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._vreset = jax.jit(jax.vmap(platoon_env.reset, in_axes=(0, p_axis)))
+        self._vstep = jax.jit(jax.vmap(platoon_env.step, in_axes=(0, 0, 0, p_axis)))
+        self.state: platoon_env.EnvState | None = None
+        self._key = None
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._key, k = jax.random.split(_seed_key(self.np_random))
+        obs, self.state = self._vreset(jax.random.split(k, self.num_envs), self.params)
+        return np.asarray(obs, np.float32), {}
+
+    def step(self, actions):
+        if self.state is None:
+            raise RuntimeError("PlatoonVectorEnv.step called before reset()")
+        u = np.asarray(actions, np.float32).reshape(-1)
+        if u.shape != (self.num_envs,):
+            raise ValueError(
+                f"expected one acceleration per platoon ({self.num_envs}), "
+                f"got shape {np.shape(actions)}"
+            )
+        self._key, k = jax.random.split(self._key)
+        obs, self.state, reward, term, trunc, info = self._vstep(
+            jax.random.split(k, self.num_envs), self.state, jnp.asarray(u), self.params
+        )
+        info = _info(info)
+        term, trunc = np.asarray(term), np.asarray(trunc)
+        info["final_obs"] = info["final_obs"].astype(np.float32)
+        info["_final_obs"] = term | trunc
+        return np.asarray(obs, np.float32), np.asarray(reward, np.float32), term, trunc, info
+
+
+class SafetyFilter(gym.ActionWrapper):
+    """The safety layer between an agent and a :class:`PlatoonEnv`: the agent's action is
+    ``u_rl`` and the platoon receives ``safety.safe_action(theta_cbf, u_rl, ...)``.
+
+    The layer sees the HDVs' true accelerations (the oracle estimate, as
+    :func:`jaxplatoon.safety.safe_policy` by default). ``last_info`` holds the
+    :class:`jaxplatoon.safety.SafetyInfo` of the last filtered action.
+
+    Args:
+      env: a :class:`PlatoonEnv` (possibly wrapped).
+      theta_cbf: :class:`jaxplatoon.cbf.CBFParams` (default: the paper's initial gains).
+      method: the QP method, one of :data:`jaxplatoon.safety.FILTER_METHODS`.
+    """
+
+    def __init__(self, env: gym.Env, theta_cbf=None, method: str = "ipm"):
+        super().__init__(env)
+        base = env.unwrapped
+        if not isinstance(base, PlatoonEnv):
+            raise TypeError(f"SafetyFilter wraps a PlatoonEnv, got {type(base).__name__}")
+        p = base.params
+        self.theta_cbf = (
+            safety.init_theta(p.n - 1 - p.cav, p.dt) if theta_cbf is None else theta_cbf
+        )
+        act = safety.make_safe_action(method)
+
+        def filt(theta, u, state, params):
+            f_hat = platoon_env.true_accelerations(state, params)
+            return act(theta, u, state, f_hat, params)
+
+        self._filter = jax.jit(filt)
+        self.last_info = None
+
+    def action(self, action):
+        base = self.env.unwrapped
+        if base.state is None:
+            raise RuntimeError("SafetyFilter.step called before reset()")
+        u_rl = jnp.float32(np.asarray(action, np.float32).reshape(-1)[0])
+        u, self.last_info = self._filter(self.theta_cbf, u_rl, base.state, base.params)
+        return np.asarray([u], np.float32)
