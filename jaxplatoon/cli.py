@@ -101,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="HDV model in the CBFs (default: nominal for safe_rl, learned for safe_rl_si)",
     )
     t.add_argument(
+        "--shard",
+        action="store_true",
+        help="split the platoons over all JAX devices (jax.sharding; on a CPU, "
+        "XLA_FLAGS=--xla_force_host_platform_device_count=N makes N devices)",
+    )
+    t.add_argument(
         "--heterogeneous",
         action="store_true",
         help="heterogeneous OVM drivers (one SI model per platoon)",
@@ -207,6 +213,12 @@ def _train(args) -> int:
         f"{cfg.batch_size} transitions ({cfg.num_envs} platoons x {cfg.num_steps} steps), "
         f"QP {cfg.qp_method}, estimator {cfg.estimator_kind}; run directory {run_dir}"
     )
+    mesh = None
+    if args.shard:
+        from jaxplatoon.ppo.sharding import platoon_mesh
+
+        mesh = platoon_mesh()
+        print(f"platoons split over {mesh.devices.size} devices", flush=True)
     print("compiling (the first chunk includes jit compilation) ...", flush=True)
     try:
         train_run(
@@ -215,6 +227,7 @@ def _train(args) -> int:
             seed=args.seed,
             progress=_print_progress,
             report=lambda s: print(s, flush=True),
+            mesh=mesh,
         )
     except ValueError as err:
         return _error(str(err))

@@ -43,6 +43,7 @@ def train_run(
     report=print,
     stop_after_updates: int | None = None,
     evaluate_at_end: bool = True,
+    mesh=None,
 ):
     """Train (or resume) into ``run_dir``; returns ``(runner, metrics_rows)``.
 
@@ -54,6 +55,9 @@ def train_run(
         evaluation table).
       stop_after_updates: end the loop early (as an interruption would), leaving a
         resumable directory.
+      mesh: a :func:`jaxplatoon.ppo.sharding.platoon_mesh` to split the platoons over its
+        devices (None: one device). The same program runs either way, and the checkpoints
+        restore on any number of devices.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -80,6 +84,10 @@ def train_run(
             rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
             rows = [r for r in rows if r["update"] <= done_updates]
         report(f"resumed {run_dir} at update {done_updates}/{config.num_updates}")
+    if mesh is not None:
+        from jaxplatoon.ppo.sharding import shard_runner
+
+        runner = shard_runner(runner, config, mesh)
 
     total = config.num_updates
     t_start, steps_start = time.perf_counter(), done_updates * config.batch_size

@@ -1,0 +1,72 @@
+"""Spreading the platoon batch of a training run over devices with ``jax.sharding``.
+
+A one-axis :class:`jax.sharding.Mesh` (``"platoons"``) over the devices; the runner's
+per-platoon arrays (platoon states, observations, returns, and the per-platoon drivers
+and SI models where the config has them) are split along their platoon axis with a
+:class:`jax.sharding.NamedSharding`, everything else (networks, optimiser, shared SI
+models, keys) is replicated. The trainer itself is unchanged: the same jitted
+``update`` / :func:`jaxplatoon.ppo.make_chunk` runs on sharded inputs, and XLA's
+partitioner places the work and the cross-device reductions (the minibatches mix
+platoons). On one device the mesh is trivial and nothing moves.
+
+Example, 2 CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``)::
+
+    init, update = make_trainer(config)
+    runner = shard_runner(jax.jit(init)(key), config, platoon_mesh())
+    runner, metrics = jax.jit(make_chunk(update, 8))(runner, 8)
+
+One host only for now. After ``jax.distributed.initialize()`` the mesh would span every
+host's devices, but :func:`shard_runner` places host-local arrays with
+``jax.device_put``, and a multi-host mesh needs ``jax.make_array_from_process_local_data``.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.train import RunnerState, components
+
+AXIS = "platoons"
+
+
+def platoon_mesh(devices=None) -> Mesh:
+    """A one-axis mesh named ``"platoons"`` over ``devices`` (default: all devices)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.array(devices), (AXIS,))
+
+
+def runner_shardings(config: TrainConfig, mesh: Mesh, runner: RunnerState) -> RunnerState:
+    """A :class:`RunnerState` of shardings: per-platoon fields split on their platoon
+    axis over the mesh, the rest replicated."""
+    n_dev = mesh.devices.size
+    if config.num_envs % n_dev:
+        raise ValueError(
+            f"num_envs = {config.num_envs} platoons do not split evenly over {n_dev} devices"
+        )
+    c = components(config)
+    split = NamedSharding(mesh, PartitionSpec(AXIS))
+    whole = NamedSharding(mesh, PartitionSpec())
+
+    def on(tree, sharded: bool):
+        return jax.tree.map(lambda _: split if sharded else whole, tree)
+
+    per_platoon_si = c.estimator.platoon_axis == 0
+    return RunnerState(
+        agent=on(runner.agent, False),
+        opt_state=on(runner.opt_state, False),
+        env_params=on(runner.env_params, config.platoon.heterogeneous),
+        env_state=on(runner.env_state, True),
+        obs=on(runner.obs, True),
+        si_state=on(runner.si_state, per_platoon_si),
+        key=whole,
+        ep_return=split,
+        update=whole,
+    )
+
+
+def shard_runner(runner: RunnerState, config: TrainConfig, mesh: Mesh) -> RunnerState:
+    """``runner`` placed on the mesh by :func:`runner_shardings`."""
+    return jax.device_put(runner, runner_shardings(config, mesh, runner))
