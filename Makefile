@@ -24,6 +24,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
 	@for b in qp_throughput train_throughput; do \
 	  if [ -f benchmarks/$$b.py ]; then $(PY) benchmarks/$$b.py || exit 1; fi; done
+	$(PY) benchmarks/report.py
 
 lint: $(STAMP)
 	$(PY) -m ruff check jaxplatoon tests benchmarks

@@ -1,0 +1,229 @@
+"""One report of the benchmarks: ``benchmarks/results/REPORT.md``.
+
+It holds the machine, every benchmark table of ``benchmarks/results/`` (as the benchmarks
+last wrote them), two scaling figures drawn from their JSON (environment throughput
+against the number of platoons; CBF-QPs per second against the batch, per solver), and
+the floating-point work of each learning controller against the machine's measured
+matrix-multiply rate:
+
+- FLOPs per environment transition, from XLA's cost analysis of the compiled programs
+  (``compiled.cost_analysis()["flops"]``) of one environment step of all platoons (the
+  policy, both safety-layer passes, the environment, the SI step) and of one minibatch
+  step (loss through the layer, gradient, Adam), scaled by the paper preset's epochs and
+  minibatch size. XLA counts a loop body once, so the IPM counts one iteration (it runs
+  about 1.2 on average, ``qp_throughput``'s iterations column) and the rest is exact.
+- The machine's peak: the best of a float32 1024 x 1024 matrix product, measured here.
+- Achieved rate: FLOPs per transition times the steps per second of ``train_throughput``
+  (1 seed), against that peak.
+
+Run: ``python benchmarks/report.py`` (the last step of ``make bench``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from _common import RESULTS, machine
+
+from jaxplatoon.io import atomic_write_text, format_cell, markdown_table
+from jaxplatoon.ppo import PRESETS
+from jaxplatoon.ppo import train as T
+
+TABLES = ("env_throughput", "qp_throughput", "train_throughput", "update_profile", "si_mse")
+
+
+def matmul_peak(n: int = 1024, repeats: int = 10) -> float:
+    """Best float32 GFLOP/s of an n x n matrix product."""
+    a = jax.random.normal(jax.random.key(0), (n, n))
+    f = jax.jit(lambda x: x @ x)
+    jax.block_until_ready(f(a))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(a))
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def _flops(fn, *args) -> float:
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost["flops"])
+
+
+def controller_flops(controller: str) -> dict:
+    """FLOPs of one environment step (all platoons) and one minibatch step, paper preset."""
+    cfg = PRESETS["paper"].replace(controller=controller)
+    c = T.components(cfg)
+    runner = jax.jit(partial(T.init_runner, c))(jax.random.key(0))
+    step = _flops(lambda r, k: T.env_step(c, r, k), runner, jax.random.key(1))
+    mb = cfg.batch_size // cfg.num_minibatches
+    # one minibatch: the epoch and minibatch loops run once each on mb transitions
+    mb_cfg = cfg.replace(num_steps=mb // cfg.num_envs, update_epochs=1, num_minibatches=1)
+    c_mb = c._replace(config=mb_cfg)
+    keys = jax.random.split(jax.random.key(2), mb_cfg.num_steps)
+    _, traj = jax.jit(
+        lambda r: jax.lax.scan(lambda r, k: T.env_step(c_mb, r, k, r.env_params), r, keys)
+    )(runner)
+    zeros = jnp.zeros((mb_cfg.num_steps, cfg.num_envs))
+    data = jax.tree.map(lambda x: x.reshape((mb, *x.shape[2:])), (traj, zeros, zeros))
+    minibatch = _flops(
+        lambda r, d: T.sgd_epochs(c_mb, r.agent, r.opt_state, d, r.env_params, jax.random.key(3)),
+        runner,
+        data,
+    )
+    per_transition = step / cfg.num_envs + cfg.update_epochs * minibatch / mb
+    return {
+        "controller": controller,
+        "env_step_flops_per_platoon": step / cfg.num_envs,
+        "minibatch_flops_per_sample": minibatch / mb,
+        "flops_per_transition": per_transition,
+    }
+
+
+def _plot(path, series: dict, xlabel: str, ylabel: str, title: str) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for label, (x, y) in series.items():
+        ax.loglog(x, y, marker="o", label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def _load(name):
+    path = RESULTS / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def scaling_figures() -> list[str]:
+    """The two scaling figures from the benchmarks' JSON; returns their file names."""
+    names = []
+    env = _load("env_throughput")
+    if env:
+        rows = [r for r in env["rows"] if r["mode"] != "python loop (baseline)"]
+        base = [r for r in env["rows"] if r["mode"] == "python loop (baseline)"]
+        series = {
+            "jit scan, vmapped": (
+                [r["platoons"] for r in rows],
+                [r["platoon_steps_per_s"] for r in rows],
+            )
+        }
+        if base:
+            series["python loop of jitted steps (baseline)"] = (
+                [r["platoons"] for r in base],
+                [r["platoon_steps_per_s"] for r in base],
+            )
+        _plot(
+            RESULTS / "env_scaling.png",
+            series,
+            "platoons",
+            "platoon-steps per second",
+            "Environment throughput (car-following CAV, head noise)",
+        )
+        names.append("env_scaling.png")
+    qp = _load("qp_throughput")
+    if qp:
+        series = {}
+        for r in qp["rows"]:
+            if r["dtype"] == "float32":
+                x, y = series.setdefault(r["method"], ([], []))
+                x.append(r["batch"])
+                y.append(r["fwd_bwd_qp_per_s"])
+        _plot(
+            RESULTS / "qp_scaling.png",
+            series,
+            "CBF-QPs per call (batch)",
+            "QPs per second, forward + backward",
+            "CBF-QP solvers, float32",
+        )
+        names.append("qp_scaling.png")
+    return names
+
+
+def main():
+    meta = machine()
+    peak = matmul_peak()
+    print(f"matmul peak {peak:.1f} GFLOP/s", flush=True)
+    train = _load("train_throughput")
+    rate = {
+        r["controller"]: r["env_steps_per_s"]
+        for r in (train["rows"] if train else [])
+        if r["seeds"] == 1
+    }
+    rows = []
+    for controller in ("ppo", "safe_rl", "safe_rl_si"):
+        row = controller_flops(controller)
+        if controller in rate:
+            achieved = row["flops_per_transition"] * rate[controller] / 1e9
+            row.update(
+                steps_per_s=rate[controller],
+                achieved_gflop_per_s=achieved,
+                share_of_peak=achieved / peak,
+            )
+        rows.append(row)
+        print(row, flush=True)
+    figures = scaling_figures()
+    lines = [
+        "# Benchmark report",
+        "",
+        f"Machine: {meta['cpu']}, {meta['cores']} cores, jax {meta['jax']} "
+        f"({meta['backend']}), {meta['date']}. Each table below was written by its "
+        "benchmark when it last ran (its own date and machine line); ratios are within one "
+        "run. The machine's speed drifts by up to 2x within hours, so compare ratios.",
+        "",
+        "## Floating-point work against the hardware",
+        "",
+        f"Matrix-multiply peak measured now: {peak:.1f} GFLOP/s (float32, 1024 x 1024). "
+        "FLOPs per transition: XLA's cost analysis of one environment step (policy, both "
+        "layer passes, environment, SI step) per platoon, plus the paper preset's 10 epochs "
+        "of the minibatch step (loss through the layer, gradient, Adam) per sample; the IPM "
+        "counts one iteration (about 1.2 run). Achieved: that times the 1-seed steps per "
+        "second of train_throughput. The peak is measured when this report runs and the "
+        "steps per second when train_throughput ran, so under the drift the share of peak "
+        "is good to about a factor of 2.",
+        "",
+        markdown_table(
+            [
+                "controller",
+                "env_step_flops_per_platoon",
+                "minibatch_flops_per_sample",
+                "flops_per_transition",
+                "steps_per_s",
+                "achieved_gflop_per_s",
+                "share_of_peak",
+            ],
+            rows,
+            format_cell,
+        ),
+        "",
+        "## Scaling",
+        "",
+    ]
+    lines += [f"![{n}]({n})" for n in figures]
+    for name in TABLES:
+        path = RESULTS / f"{name}.md"
+        if path.exists():
+            text = path.read_text().strip().splitlines()
+            lines += ["", "## " + text[0].lstrip("# "), *text[1:]]
+    atomic_write_text(RESULTS / "REPORT.md", "\n".join(lines) + "\n")
+    (RESULTS / "flops.json").write_text(
+        json.dumps({"machine": meta, "matmul_peak_gflop_per_s": peak, "rows": rows}, indent=2)
+    )
+    print(f"wrote {RESULTS / 'REPORT.md'}")
+
+
+if __name__ == "__main__":
+    main()
