@@ -15,6 +15,8 @@ matrix-multiply rate:
 - The machine's peak: the best of a float32 1024 x 1024 matrix product, measured here.
 - Achieved rate: FLOPs per transition times the steps per second of ``train_throughput``
   (1 seed), against that peak.
+- Seeds: training steps per second of ppo and safe_rl (paper preset, IPM) with 1 to 64
+  seeds vmapped, measured here, each as a ratio to 1 seed in the same run.
 
 Run: ``python benchmarks/report.py`` (the last step of ``make bench``).
 """
@@ -83,6 +85,40 @@ def controller_flops(controller: str) -> dict:
         "minibatch_flops_per_sample": minibatch / mb,
         "flops_per_transition": per_transition,
     }
+
+
+SEEDS = (1, 2, 4, 8, 16, 32, 64)
+
+
+def seed_scaling(controllers=("ppo", "safe_rl"), seeds=SEEDS) -> list[dict]:
+    """Steps per second of one paper-preset update with S seeds vmapped (compiled apart,
+    the best of two timed calls), and the ratio to 1 seed measured in the same run."""
+    rows = []
+    for controller in controllers:
+        init, update = T.make_trainer(PRESETS["paper"].replace(controller=controller))
+        batch = PRESETS["paper"].batch_size
+        base = None
+        for S in seeds:
+            runner = jax.jit(jax.vmap(init))(jax.random.split(jax.random.key(0), S))
+            step = jax.jit(jax.vmap(update)).lower(runner).compile()
+            jax.block_until_ready(step(runner))
+            best = float("inf")
+            for _ in range(2):
+                t0 = time.perf_counter()
+                jax.block_until_ready(step(runner))
+                best = min(best, time.perf_counter() - t0)
+            rate = S * batch / best
+            base = rate if base is None else base
+            rows.append(
+                {
+                    "controller": controller,
+                    "seeds": S,
+                    "steps_per_s": rate,
+                    "ratio_to_1_seed": rate / base,
+                }
+            )
+            print(rows[-1], flush=True)
+    return rows
 
 
 def _plot(path, series: dict, xlabel: str, ylabel: str, title: str) -> None:
@@ -176,6 +212,20 @@ def main():
         rows.append(row)
         print(row, flush=True)
     figures = scaling_figures()
+    seeds = seed_scaling()
+    series = {}
+    for r in seeds:
+        x, y = series.setdefault(r["controller"], ([], []))
+        x.append(r["seeds"])
+        y.append(r["steps_per_s"])
+    _plot(
+        RESULTS / "seeds_scaling.png",
+        series,
+        "seeds trained at once (vmap)",
+        "environment steps per second (all seeds)",
+        "Training throughput against seeds, paper preset",
+    )
+    figures.append("seeds_scaling.png")
     lines = [
         "# Benchmark report",
         "",
@@ -211,6 +261,13 @@ def main():
         "",
         "## Scaling",
         "",
+        "Seeds: one paper-preset update of all seeds vmapped, steps per second over all "
+        "seeds, ratio to 1 seed in this run (ppo; safe_rl with the IPM layer).",
+        "",
+        markdown_table(
+            ["controller", "seeds", "steps_per_s", "ratio_to_1_seed"], seeds, format_cell
+        ),
+        "",
     ]
     lines += [f"![{n}]({n})" for n in figures]
     for name in TABLES:
@@ -220,7 +277,10 @@ def main():
             lines += ["", "## " + text[0].lstrip("# "), *text[1:]]
     atomic_write_text(RESULTS / "REPORT.md", "\n".join(lines) + "\n")
     (RESULTS / "flops.json").write_text(
-        json.dumps({"machine": meta, "matmul_peak_gflop_per_s": peak, "rows": rows}, indent=2)
+        json.dumps(
+            {"machine": meta, "matmul_peak_gflop_per_s": peak, "rows": rows, "seeds": seeds},
+            indent=2,
+        )
     )
     print(f"wrote {RESULTS / 'REPORT.md'}")
 
