@@ -139,6 +139,16 @@ def _plot(path, series: dict, xlabel: str, ylabel: str, title: str) -> None:
     fig.savefig(path)
 
 
+def _series(rows, group: str, x: str, y: str) -> dict:
+    """``{rows' group value: ([x...], [y...])}`` in row order, for :func:`_plot`."""
+    out = {}
+    for r in rows:
+        xs, ys = out.setdefault(r[group], ([], []))
+        xs.append(r[x])
+        ys.append(r[y])
+    return out
+
+
 def _load(name):
     path = RESULTS / f"{name}.json"
     return json.loads(path.read_text()) if path.exists() else None
@@ -172,15 +182,10 @@ def scaling_figures() -> list[str]:
         names.append("env_scaling.png")
     qp = _load("qp_throughput")
     if qp:
-        series = {}
-        for r in qp["rows"]:
-            if r["dtype"] == "float32":
-                x, y = series.setdefault(r["method"], ([], []))
-                x.append(r["batch"])
-                y.append(r["fwd_bwd_qp_per_s"])
+        float32 = [r for r in qp["rows"] if r["dtype"] == "float32"]
         _plot(
             RESULTS / "qp_scaling.png",
-            series,
+            _series(float32, "method", "batch", "fwd_bwd_qp_per_s"),
             "CBF-QPs per call (batch)",
             "QPs per second, forward + backward",
             "CBF-QP solvers, float32",
@@ -213,14 +218,9 @@ def main():
         print(row, flush=True)
     figures = scaling_figures()
     seeds = seed_scaling()
-    series = {}
-    for r in seeds:
-        x, y = series.setdefault(r["controller"], ([], []))
-        x.append(r["seeds"])
-        y.append(r["steps_per_s"])
     _plot(
         RESULTS / "seeds_scaling.png",
-        series,
+        _series(seeds, "controller", "seeds", "steps_per_s"),
         "seeds trained at once (vmap)",
         "environment steps per second (all seeds)",
         "Training throughput against seeds, paper preset",
