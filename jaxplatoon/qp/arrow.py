@@ -180,8 +180,9 @@ def _loop(qp: ArrowQP, max_iter: int, tol: float, unroll: int, finish_early: boo
         st, trips, _ = carry
         for _ in range(unroll):
             st = _iteration(qp, scale, tol, st)
-        found = _search(qp, st.best[3], st.best[2]) if finish_early else ()
+        found = ()
         if finish_early:
+            found = _search(qp, st.best[3], st.best[2])
             st = st._replace(done=st.done | found[1])
         return st, trips + 1, found
 
@@ -189,15 +190,13 @@ def _loop(qp: ArrowQP, max_iter: int, tol: float, unroll: int, finish_early: boo
         st, trips, _ = carry
         return jnp.any(~st.done) & (trips * unroll < max_iter)
 
+    found = ()
     if finish_early:
         # the search of the last trip is on the final best iterate (a frozen lane's best
         # does not move), so it is carried out of the loop instead of run again after it;
         # before any trip: the IPM's own rows and no valid polish
-        z0, s0 = st.best[3], st.best[2]
-        x0, y0 = st.best[0], st.best[1]
+        x0, y0, s0, z0, _ = st.best
         found = (z0 > s0, jnp.zeros(res.shape, bool), x0, y0)
-    else:
-        found = ()
     st, _, found = jax.lax.while_loop(cond, body, (st, jnp.int32(0), found))
     x, y, s, z, res = st.best  # the iterate with the lowest residual, usually the last
     active, valid, xp, yp = found if finish_early else _search(qp, z, s)
