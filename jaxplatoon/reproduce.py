@@ -110,7 +110,7 @@ def _train_one(config: TrainConfig, seeds: int, run_dir: Path, report) -> tuple:
 
     init, update = make_trainer(config)
     keys = jax.random.split(jax.random.key(0), seeds)
-    like = jax.jit(jax.vmap(init))(keys)
+    like = jax.eval_shape(jax.vmap(init), keys)  # the structure a checkpoint restores into
     status = run_dir / "status.json"
     why = "incomplete"
     if status.exists() and (run_dir / "metrics.npz").exists():
@@ -139,7 +139,7 @@ def _train_one(config: TrainConfig, seeds: int, run_dir: Path, report) -> tuple:
     write_config(run_dir, config, seeds)  # "seed" records the number of seeds here
 
     chunk = jax.jit(jax.vmap(make_chunk(update, config.updates_per_chunk), in_axes=(0, None)))
-    runner, rows, done, t0 = like, [], 0, time.perf_counter()
+    runner, rows, done, t0 = jax.jit(jax.vmap(init))(keys), [], 0, time.perf_counter()
     while done < config.num_updates:
         n = min(config.updates_per_chunk, config.num_updates - done)
         runner, m = chunk(runner, n)

@@ -59,9 +59,11 @@ class Checkpoints:
         self._mgr.wait_until_finished()
 
     def restore(self, step: int, like):
+        """The runner saved at ``step``; ``like`` gives its structure, shapes and dtypes:
+        a runner, or an abstract one from ``jax.eval_shape`` (nothing is computed)."""
         abstract = jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if hasattr(x, "shape") else x,
-            _key_data(like),
+            jax.eval_shape(_key_data, like),
         )
         return _key_wrap(self._mgr.restore(step, args=self._ocp.args.StandardRestore(abstract)))
 
@@ -127,7 +129,7 @@ def load_run(run_dir, report=print):
     if ckpts is None or not ckpts.steps():
         raise ValueError(f"{run_dir} has no checkpoint yet")
     init, _ = make_trainer(config)
-    _, runner = ckpts.restore_newest(jax.jit(init)(jax.random.key(seed)), report)
+    _, runner = ckpts.restore_newest(jax.eval_shape(init, jax.random.key(seed)), report)
     if runner is None:
         raise ValueError(f"{run_dir}: no checkpoint restores")
     return config, runner

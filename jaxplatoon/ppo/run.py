@@ -73,13 +73,13 @@ def train_run(
     init, update = make_trainer(config)
     run_chunk = jax.jit(make_chunk(update, config.updates_per_chunk))
     ckpts = Checkpoints(run_dir / "checkpoints")
-    runner = jax.jit(init)(jax.random.key(seed))
+    key = jax.random.key(seed)
     metrics_path = run_dir / "metrics.jsonl"
     rows: list[dict] = []
-    done_updates, restored = ckpts.restore_newest(runner, report)
+    done_updates, restored = ckpts.restore_newest(jax.eval_shape(init, key), report)
     ckpts.set_aside(done_updates, report)
+    runner = jax.jit(init)(key) if restored is None else restored
     if restored is not None:
-        runner = restored
         if metrics_path.exists():
             rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
             rows = [r for r in rows if r["update"] <= done_updates]
