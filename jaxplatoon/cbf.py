@@ -59,10 +59,13 @@ def _logit(p):
 
 
 def init_cbf_params(n_followers: int, dt: float = 0.1, k_cbf=1.0, k_feas=10.0) -> CBFParams:
-    """theta_cbf at the paper's initial gains {1, 1, ..., 10} (dt may be traced)."""
-    if isinstance(dt, int | float) and not 0 < k_cbf * dt <= 1:
+    """theta_cbf at the initial gains ``k_cbf`` (CAV and followers) and ``k_feas``, by
+    default the paper's {1, 1, ..., 10}. Any argument may be traced; concrete ones are
+    checked."""
+    concrete = all(isinstance(x, int | float) for x in (dt, k_cbf))
+    if concrete and not 0 < k_cbf * dt <= 1:
         raise ValueError(f"k_cbf must be in (0, 1/dt] = (0, {1 / dt}], got {k_cbf}")
-    if k_feas <= 0:
+    if isinstance(k_feas, int | float) and k_feas <= 0:
         raise ValueError(f"k_feas must be > 0, got {k_feas}")
     raw = _logit(jnp.clip(jnp.float32(k_cbf) * dt, 1e-6, 1 - 1e-6))
     return CBFParams(

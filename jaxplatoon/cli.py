@@ -1,4 +1,4 @@
-"""Command line: ``python -m jaxplatoon train|evaluate|si-eval|reproduce ...``.
+"""Command line: ``python -m jaxplatoon train|sweep|evaluate|si-eval|reproduce ...``.
 
 Bad options give a one-line message on stderr and exit code 2.
 
@@ -44,6 +44,60 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def _add_config_options(t) -> None:
+    """The training options ``train`` and ``sweep`` share."""
+    t.add_argument(
+        "--preset",
+        choices=PRESET_NAMES,
+        default="fast",
+        help="fast: many platoons, large batches (default); paper: the paper's "
+        "hyperparameters and budget (200k steps, 2048 per update, minibatch 64, 10 epochs)",
+    )
+    t.add_argument(
+        "--controller",
+        choices=LEARNING_CONTROLLERS,
+        default="safe_rl_si",
+        help="what to train (default: safe_rl_si, the paper's method)",
+    )
+    t.add_argument("--total-timesteps", type=int, help="environment steps in all")
+    t.add_argument("--num-envs", type=int, help="platoons simulated in parallel")
+    t.add_argument("--num-steps", type=int, help="rollout steps per platoon per update")
+    t.add_argument("--update-epochs", type=int, help="PPO epochs per update")
+    t.add_argument("--num-minibatches", type=int, help="minibatches per epoch")
+    t.add_argument("--lr", type=float, help="Adam learning rate (linearly decayed)")
+    t.add_argument(
+        "--qp",
+        choices=FILTER_METHODS,
+        help="QP solver of the safety layer (qpax: comparison only, it calls LAPACK)",
+    )
+    t.add_argument(
+        "--estimator",
+        choices=ESTIMATORS,
+        help="HDV model in the CBFs (default: nominal for safe_rl, learned for safe_rl_si)",
+    )
+    t.add_argument(
+        "--shard",
+        action="store_true",
+        help="split the platoons (train) or the members (sweep) over all JAX devices "
+        "(jax.sharding; on a CPU, "
+        "XLA_FLAGS=--xla_force_host_platform_device_count=N makes N devices)",
+    )
+    t.add_argument(
+        "--heterogeneous",
+        action="store_true",
+        help="heterogeneous OVM drivers (one SI model per platoon)",
+    )
+    t.add_argument(
+        "--nominal-alphas",
+        type=float,
+        nargs=3,
+        metavar=("A1", "A2", "A3"),
+        help="coefficients of the nominal HDV model a1 ds - a2 dv + a3 dv_prev used "
+        "without SI (default 1 1 1; the authors' test script uses 3 3 3)",
+    )
+    t.add_argument("--updates-per-chunk", type=int, help="updates between checkpoints")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxplatoon", description="Safe RL for mixed-autonomy platoons in JAX.")
     p.add_argument(
@@ -69,57 +123,33 @@ def build_parser() -> argparse.ArgumentParser:
         "training_curve.png, eval.json, eval.md and status.json; an interrupted run "
         "resumes from its last checkpoint when started again with the same options.",
     )
-    t.add_argument(
-        "--preset",
-        choices=PRESET_NAMES,
-        default="fast",
-        help="fast: many platoons, large batches (default); paper: the paper's "
-        "hyperparameters and budget (200k steps, 2048 per update, minibatch 64, 10 epochs)",
-    )
-    t.add_argument(
-        "--controller",
-        choices=LEARNING_CONTROLLERS,
-        default="safe_rl_si",
-        help="what to train (default: safe_rl_si, the paper's method)",
-    )
+    _add_config_options(t)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--run-dir", help="default: runs/<controller>_<preset>_seed<seed>")
-    t.add_argument("--total-timesteps", type=int, help="environment steps in all")
-    t.add_argument("--num-envs", type=int, help="platoons simulated in parallel")
-    t.add_argument("--num-steps", type=int, help="rollout steps per platoon per update")
-    t.add_argument("--update-epochs", type=int, help="PPO epochs per update")
-    t.add_argument("--num-minibatches", type=int, help="minibatches per epoch")
-    t.add_argument("--lr", type=float, help="Adam learning rate (linearly decayed)")
-    t.add_argument(
-        "--qp",
-        choices=FILTER_METHODS,
-        help="QP solver of the safety layer (qpax: comparison only, it calls LAPACK)",
+
+    w = sub.add_parser(
+        "sweep",
+        help="train a grid of hyperparameters and seeds as one vmapped program",
+        description="Train every combination of the --grid values, each with --seeds "
+        "seeds, as one vmapped, jitted program (the static options below are shared). The "
+        "run directory receives sweep.json, members.json, metrics.jsonl (every metric a list "
+        "over the members), checkpoints/<update>/, summary.json and summary.md (members "
+        "ranked by collisions, then return, over the last quarter of the updates), best/ "
+        "(the best member as a run directory of its own, for evaluate --run-dir) and "
+        "status.json; an interrupted sweep resumes like train.",
     )
-    t.add_argument(
-        "--estimator",
-        choices=ESTIMATORS,
-        help="HDV model in the CBFs (default: nominal for safe_rl, learned for safe_rl_si)",
+    _add_config_options(w)
+    w.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="NAME=V1,V2,...",
+        help="values of one hyperparameter (repeat for more); NAME is one of "
+        "lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_cbf, init_k_feas, tau",
     )
-    t.add_argument(
-        "--shard",
-        action="store_true",
-        help="split the platoons over all JAX devices (jax.sharding; on a CPU, "
-        "XLA_FLAGS=--xla_force_host_platform_device_count=N makes N devices)",
-    )
-    t.add_argument(
-        "--heterogeneous",
-        action="store_true",
-        help="heterogeneous OVM drivers (one SI model per platoon)",
-    )
-    t.add_argument(
-        "--nominal-alphas",
-        type=float,
-        nargs=3,
-        metavar=("A1", "A2", "A3"),
-        help="coefficients of the nominal HDV model a1 ds - a2 dv + a3 dv_prev used "
-        "without SI (default 1 1 1; the authors' test script uses 3 3 3)",
-    )
-    t.add_argument("--updates-per-chunk", type=int, help="updates between checkpoints")
+    w.add_argument("--seeds", type=int, default=1, help="seeds per grid point (default 1)")
+    w.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
+    w.add_argument("--run-dir", help="default: runs/sweep_<controller>_<preset>")
 
     e = sub.add_parser("evaluate", help="evaluate a trained run or a built-in controller")
     e.add_argument("--run-dir", help="a run directory (its newest checkpoint is evaluated)")
@@ -187,9 +217,9 @@ def _print_progress(update: int, row: dict) -> None:
     )
 
 
-def _train(args) -> int:
+def _config(args):
+    """The preset with the options given; ``ValueError`` on an invalid combination."""
     from jaxplatoon.ppo import PRESETS
-    from jaxplatoon.ppo.run import train_run
 
     changes = {"controller": args.controller}
     for opt, fld in _OVERRIDES.items():
@@ -197,10 +227,24 @@ def _train(args) -> int:
             value = getattr(args, opt)
             changes[fld] = tuple(value) if isinstance(value, list) else value
     cfg = PRESETS[args.preset]
+    if args.heterogeneous:
+        changes["platoon"] = cfg.platoon.replace(heterogeneous=True)
+    return cfg.replace(**changes)
+
+
+def _mesh(args, make):
+    if not args.shard:
+        return None
+    mesh = make()
+    print(f"split over {mesh.devices.size} devices", flush=True)
+    return mesh
+
+
+def _train(args) -> int:
+    from jaxplatoon.ppo.run import train_run
+
     try:
-        if args.heterogeneous:
-            changes["platoon"] = cfg.platoon.replace(heterogeneous=True)
-        cfg = cfg.replace(**changes)
+        cfg = _config(args)
     except ValueError as err:
         return _error(str(err))
     run_dir = Path(args.run_dir or f"runs/{cfg.controller}_{args.preset}_seed{args.seed}")
@@ -213,12 +257,9 @@ def _train(args) -> int:
         f"{cfg.batch_size} transitions ({cfg.num_envs} platoons x {cfg.num_steps} steps), "
         f"QP {cfg.qp_method}, estimator {cfg.estimator_kind}; run directory {run_dir}"
     )
-    mesh = None
-    if args.shard:
-        from jaxplatoon.ppo.sharding import platoon_mesh
+    from jaxplatoon.ppo.sharding import platoon_mesh
 
-        mesh = platoon_mesh()
-        print(f"platoons split over {mesh.devices.size} devices", flush=True)
+    mesh = _mesh(args, platoon_mesh)
     print("compiling (the first chunk includes jit compilation) ...", flush=True)
     try:
         train_run(
@@ -232,6 +273,66 @@ def _train(args) -> int:
     except ValueError as err:
         return _error(str(err))
     print(f"done: {run_dir}")
+    return 0
+
+
+def _parse_grid(items) -> tuple:
+    grid = []
+    for item in items:
+        name, sep, values = item.partition("=")
+        try:
+            parsed = tuple(float(v) for v in values.split(","))
+        except ValueError:
+            parsed = ()
+        if not sep or not name or not parsed:
+            raise ValueError(f"--grid {item!r}: expected NAME=V1,V2,... with numbers")
+        grid.append((name, parsed))
+    return tuple(grid)
+
+
+def _sweep(args) -> int:
+    from jaxplatoon.ppo.sharding import member_mesh
+    from jaxplatoon.ppo.sweep import Sweep, sweep_run
+
+    if args.seeds < 1:
+        return _error(f"--seeds must be >= 1, got {args.seeds}")
+    try:
+        sweep = Sweep(
+            _config(args), _parse_grid(args.grid), tuple(range(args.seed, args.seed + args.seeds))
+        )
+    except ValueError as err:
+        return _error(str(err))
+    cfg = sweep.base
+    run_dir = Path(args.run_dir or f"runs/sweep_{cfg.controller}_{args.preset}")
+    if (run_dir / "status.json").exists():
+        print(f"{run_dir} is complete (delete it or give --run-dir to sweep again):")
+        print((run_dir / "summary.md").read_text())
+        return 0
+    n = len(sweep.members())
+    print(
+        f"sweeping {cfg.controller} ({args.preset} preset): {n} members "
+        f"({len(sweep.points())} grid points x {len(sweep.seeds)} seeds), {cfg.num_updates} "
+        f"updates x {cfg.batch_size} transitions each; run directory {run_dir}"
+    )
+    mesh = _mesh(args, member_mesh)
+    print("compiling (the first chunk includes jit compilation) ...", flush=True)
+
+    def progress(update, row):
+        ret = "-" if row["mean_return"] is None else f"{row['mean_return']:.1f}"
+        best = "-" if row["best_return"] is None else f"{row['best_return']:.1f}"
+        print(
+            f"update {update:4d}/{row['num_updates']}  return mean {ret} best {best}  "
+            f"collisions {row['collisions']:4d}  {row['steps_per_s']:9.0f} steps/s (all members)",
+            flush=True,
+        )
+
+    try:
+        sweep_run(
+            sweep, run_dir, progress=progress, report=lambda m: print(m, flush=True), mesh=mesh
+        )
+    except ValueError as err:
+        return _error(str(err))
+    print(f"done: {run_dir} (best member: {run_dir / 'best'})")
     return 0
 
 
@@ -377,6 +478,8 @@ def main(argv=None) -> int:
     with watchdog:
         if args.command == "train":
             return _train(args)
+        if args.command == "sweep":
+            return _sweep(args)
         if args.command == "evaluate":
             return _evaluate(args)
         if args.command == "reproduce":

@@ -198,7 +198,9 @@ def config_from_dict(cls, data, where: str = "config"):
     """Rebuild the frozen dataclass ``cls`` from :func:`config_to_dict`'s output, recursively.
 
     Nested dataclasses are rebuilt from their dicts and lists become tuples; every class
-    validates itself as it is built. A missing or unknown key, a value of the wrong kind
+    validates itself as it is built. A field whose metadata says ``optional`` (one added
+    after files were written) may be missing and takes its default. Any other missing key,
+    an unknown key, a value of the wrong kind
     or an invalid value raises a ``ValueError`` naming ``where`` (e.g. the file) and the
     field, e.g. ``runs/x/config.json: TrainConfig.platoon.n: missing``.
     """
@@ -212,11 +214,12 @@ def config_from_dict(cls, data, where: str = "config"):
         unknown = sorted(set(data) - names)
         if unknown:
             raise ValueError(f"{where}: {path}.{unknown[0]}: unknown field")
-        missing = sorted(names - set(data))
+        optional = {f.name for f in dataclasses.fields(cls) if f.metadata.get("optional")}
+        missing = sorted(names - set(data) - optional)
         if missing:
             raise ValueError(f"{where}: {path}.{missing[0]}: missing")
         values = {}
-        for name in names:
+        for name in names & set(data):
             value, kind = data[name], hints[name]
             if dataclasses.is_dataclass(kind):
                 value = build(kind, value, f"{path}.{name}")

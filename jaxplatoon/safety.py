@@ -134,9 +134,10 @@ def _ipm_options(dtype, options):
     return out
 
 
-def init_theta(n_followers: int, dt=0.1) -> cbf.CBFParams:
-    """The layer's trainable theta_cbf at the paper's initial gains {1, ..., 1, 10}."""
-    return cbf.init_cbf_params(n_followers, dt)
+def init_theta(n_followers: int, dt=0.1, k_cbf=1.0, k_feas=10.0) -> cbf.CBFParams:
+    """The layer's trainable theta_cbf at the initial gains ``k_cbf`` (CAV and followers)
+    and ``k_feas``: by default the paper's {1, ..., 1, 10}. The gains may be traced."""
+    return cbf.init_cbf_params(n_followers, dt, k_cbf, k_feas)
 
 
 def gain_summary(theta_cbf: cbf.CBFParams, dt) -> dict:

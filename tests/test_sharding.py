@@ -1,7 +1,8 @@
 """Sharding the platoon batch over devices: on 2 CPU devices
 (``--xla_force_host_platform_device_count=2``, in a subprocess since the device count is
 fixed when JAX starts) two training updates give the single-device result to float
-tolerance, and the per-platoon state stays split over both devices."""
+tolerance, and the per-platoon state stays split over both devices; a sweep's members
+split over the devices give the single-device rows."""
 
 import os
 import subprocess
@@ -57,6 +58,16 @@ SCRIPT = textwrap.dedent(
     from jaxplatoon.ppo.checkpoint import load_run
     _, restored = load_run(d)
     assert int(restored.update) == 2
+    # a sweep's members split over the devices: the same rows as on one device
+    from jaxplatoon.ppo.sharding import member_mesh
+    from jaxplatoon.ppo.sweep import Sweep, sweep_run
+    sweep = Sweep(cfg, (("lr", (3e-4, 1e-3)),))
+    _, rows1, _ = sweep_run(sweep, tempfile.mkdtemp(), **quiet)
+    r2, rows2, _ = sweep_run(sweep, tempfile.mkdtemp(), mesh=member_mesh(), **quiet)
+    for a, b in zip(rows1, rows2, strict=True):
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    assert len(r2.agent["log_std"].sharding.device_set) == 2
     print("SHARDED OK")
     """
 )

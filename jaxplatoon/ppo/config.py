@@ -34,6 +34,10 @@ class TrainConfig:
     max_grad_norm: float = 0.5
     reward_scale: float = 0.01  # rewards are multiplied by this for learning only
     init_log_std: float = 0.0
+    # theta_cbf's initial gains (spec: 1 for the CAV and follower CBFs, 10 for feasibility);
+    # files written before these fields existed read as the defaults
+    init_k_cbf: float = field(default=1.0, metadata={"optional": True})
+    init_k_feas: float = field(default=10.0, metadata={"optional": True})
     qp_method: str = "ipm"
     estimator: str = ""  # "" = the controller's default (nominal / learned)
     learned_si: LearnedSIConfig = field(default_factory=LearnedSIConfig)
@@ -77,6 +81,12 @@ class TrainConfig:
         need(self.ent_coef >= 0 and self.vf_coef >= 0, "ent_coef", ">= 0 (vf_coef too)")
         need(self.max_grad_norm > 0, "max_grad_norm", "> 0")
         need(self.reward_scale > 0, "reward_scale", "> 0")
+        need(
+            0 < self.init_k_cbf * self.platoon.dt <= 1,
+            "init_k_cbf",
+            f"in (0, 1/dt] = (0, {1 / self.platoon.dt:g}]",
+        )
+        need(self.init_k_feas > 0, "init_k_feas", "> 0")
         need(self.qp_method in FILTER_METHODS, "qp_method", f"one of {FILTER_METHODS}")
         need(self.estimator in ("", *ESTIMATORS), "estimator", f"'' or one of {ESTIMATORS}")
         need(

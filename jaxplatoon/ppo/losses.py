@@ -37,7 +37,9 @@ def ppo_loss(mu_s, sigma, value, mb, adv, targets, config):
       sigma: the policy's standard deviation; value: (N,) the critic's values.
       mb: the minibatch of transitions (``action``, ``logp``, ``value``).
       adv, targets: (N,) from :func:`gae`.
-      config: ``clip_eps``, ``vf_coef`` and ``ent_coef``.
+      config: anything with ``clip_eps``, ``vf_coef`` and ``ent_coef`` (a
+        :class:`~jaxplatoon.ppo.TrainConfig`, or the trainer's ``Hyper``, whose values may
+        be traced).
     """
     dist = distrax.Normal(mu_s, sigma)
     ratio = jnp.exp(dist.log_prob(mb.action) - mb.logp)

@@ -15,6 +15,9 @@ Example, 2 CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``):
     runner = shard_runner(jax.jit(init)(key), config, platoon_mesh())
     runner, metrics = jax.jit(make_chunk(update, 8))(runner, 8)
 
+A sweep (:mod:`jaxplatoon.ppo.sweep`) splits its members instead: :func:`member_mesh`
+and :func:`shard_members` put the leading member axis of every runner leaf on the devices.
+
 One host only for now. After ``jax.distributed.initialize()`` the mesh would span every
 host's devices, but :func:`shard_runner` places host-local arrays with
 ``jax.device_put``, and a multi-host mesh needs ``jax.make_array_from_process_local_data``.
@@ -30,6 +33,7 @@ from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.train import RunnerState, components
 
 AXIS = "platoons"
+MEMBERS = "members"
 
 
 def platoon_mesh(devices=None) -> Mesh:
@@ -70,3 +74,18 @@ def runner_shardings(config: TrainConfig, mesh: Mesh, runner: RunnerState) -> Ru
 def shard_runner(runner: RunnerState, config: TrainConfig, mesh: Mesh) -> RunnerState:
     """``runner`` placed on the mesh by :func:`runner_shardings`."""
     return jax.device_put(runner, runner_shardings(config, mesh, runner))
+
+
+def member_mesh(devices=None) -> Mesh:
+    """A one-axis mesh named ``"members"`` over ``devices`` (default: all devices)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.array(devices), (MEMBERS,))
+
+
+def shard_members(tree, mesh: Mesh):
+    """``tree`` (every leaf with a leading member axis) split on that axis over the mesh."""
+    n_dev, (axis,) = mesh.devices.size, mesh.axis_names
+    sizes = {x.shape[0] for x in jax.tree.leaves(tree)}
+    if len(sizes) != 1 or next(iter(sizes)) % n_dev:
+        raise ValueError(f"{sorted(sizes)} sweep members do not split evenly over {n_dev} devices")
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(axis)))

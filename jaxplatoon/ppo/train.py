@@ -69,6 +69,41 @@ class RunnerState(NamedTuple):
     update: jax.Array  # int32 updates done
 
 
+class Hyper(NamedTuple):
+    """The hyperparameters a sweep varies, held as data instead of static config fields.
+
+    :func:`hyper` gives a config's own values (Python floats, folded into the program as
+    before); :mod:`jaxplatoon.ppo.sweep` passes arrays with a leading member axis under
+    ``vmap``, so one compiled program trains every member. ``lr``, ``ent_coef``,
+    ``clip_eps`` and ``vf_coef`` act in each update; ``init_log_std`` and the initial CBF
+    gains ``init_k_cbf`` (CAV and followers) and ``init_k_feas`` at initialisation; ``tau``,
+    the CBFs' time headway, is written into the runner's ``EnvParams`` at initialisation.
+    """
+
+    lr: object
+    ent_coef: object
+    clip_eps: object
+    vf_coef: object
+    init_log_std: object
+    init_k_cbf: object
+    init_k_feas: object
+    tau: object
+
+
+def hyper(config: TrainConfig) -> Hyper:
+    """The config's own :class:`Hyper` values."""
+    return Hyper(
+        lr=config.lr,
+        ent_coef=config.ent_coef,
+        clip_eps=config.clip_eps,
+        vf_coef=config.vf_coef,
+        init_log_std=config.init_log_std,
+        init_k_cbf=config.init_k_cbf,
+        init_k_feas=config.init_k_feas,
+        tau=config.platoon.tau,
+    )
+
+
 class Components(NamedTuple):
     """The choices a :class:`TrainConfig` makes, made once (static: closed over, never traced).
 
@@ -83,17 +118,19 @@ class Components(NamedTuple):
     tx: optax.GradientTransformation
 
 
-def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """Adam with global-norm clipping; the learning rate anneals linearly per update."""
+def make_optimizer(config: TrainConfig, lr=None) -> optax.GradientTransformation:
+    """Adam with global-norm clipping; the learning rate (``config.lr`` unless ``lr``, which
+    may be traced, is given) anneals linearly per update."""
+    lr = config.lr if lr is None else lr
     n_sgd = config.update_epochs * config.num_minibatches
 
     def schedule(count):
         frac = 1.0 - (count // n_sgd) / config.num_updates
-        return config.lr * frac
+        return lr * frac
 
     return optax.chain(
         optax.clip_by_global_norm(config.max_grad_norm),
-        optax.adam(learning_rate=schedule if config.anneal_lr else config.lr, eps=1e-5),
+        optax.adam(learning_rate=schedule if config.anneal_lr else lr, eps=1e-5),
     )
 
 
@@ -157,17 +194,21 @@ def trained_policy(runner, config: TrainConfig):
     return policy
 
 
-def init_runner(c: Components, key) -> RunnerState:
-    """Fresh networks at the paper's initial CBF gains, reset platoons, a fresh estimator."""
+def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
+    """Fresh networks at the initial CBF gains (the paper's {1, ..., 1, 10} by default),
+    reset platoons, a fresh estimator. ``h`` defaults to the config's :func:`hyper`."""
     config, pc, B = c.config, c.config.platoon, c.config.num_envs
+    h = hyper(config) if h is None else h
     k_env, k_actor, k_critic, k_si, k_reset, key = jax.random.split(key, 6)
     env_params = make_env_params(config, k_env)
+    if h.tau is not pc.tau:  # a swept headway (traced): the CBFs of every platoon use it
+        env_params = env_params.replace(tau=jnp.full_like(env_params.tau, h.tau))
     dummy = jnp.zeros((2 * pc.n - 1,))
     agent = {
         "actor": Actor().init(k_actor, dummy, -5.0, 5.0),
         "critic": Critic().init(k_critic, dummy),
-        "log_std": jnp.float32(config.init_log_std),
-        "cbf": safety.init_theta(pc.n - 1 - pc.cav, pc.dt),
+        "log_std": jnp.asarray(h.init_log_std, jnp.float32),
+        "cbf": safety.init_theta(pc.n - 1 - pc.cav, pc.dt, h.init_k_cbf, h.init_k_feas),
     }
     obs, env_state = jax.vmap(env.reset, in_axes=(0, _platoon_axis(c)))(
         jax.random.split(k_reset, B), env_params
@@ -250,7 +291,7 @@ def env_step(
     return runner, tr
 
 
-def loss_fn(c: Components, agent, mb: Transition, adv, targets, env_params_mb):
+def loss_fn(c: Components, h: Hyper, agent, mb: Transition, adv, targets, env_params_mb):
     """The PPO loss of one minibatch, its mean actions recomputed through the layer."""
 
     def one(obs, s, v, f_hat, ep):
@@ -260,10 +301,10 @@ def loss_fn(c: Components, agent, mb: Transition, adv, targets, env_params_mb):
         mb.obs, mb.s, mb.v, mb.f_hat, env_params_mb
     )
     value = Critic().apply(agent["critic"], mb.obs)
-    return ppo_loss(mu_s, jnp.exp(agent["log_std"]), value, mb, adv, targets, c.config)
+    return ppo_loss(mu_s, jnp.exp(agent["log_std"]), value, mb, adv, targets, h)
 
 
-def sgd_epochs(c: Components, agent, opt_state, data, env_params, key):
+def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key):
     """``update_epochs`` shuffled passes of minibatch steps over the flattened rollout.
 
     ``data`` is ``(traj, adv, targets)`` flattened to (T*B, ...); per-platoon EnvParams
@@ -271,6 +312,7 @@ def sgd_epochs(c: Components, agent, opt_state, data, env_params, key):
     shape (epochs, minibatches).
     """
     config = c.config
+    tx = make_optimizer(config, h.lr)  # c.tx, with the learning rate of h
     n = config.num_envs * config.num_steps
     env_idx = jnp.tile(jnp.arange(config.num_envs), config.num_steps)
 
@@ -283,10 +325,10 @@ def sgd_epochs(c: Components, agent, opt_state, data, env_params, key):
         ep_mb = (
             env_params if _platoon_axis(c) is None else jax.tree.map(lambda x: x[ix], env_params)
         )
-        (_, aux), grads = jax.value_and_grad(partial(loss_fn, c), has_aux=True)(
+        (_, aux), grads = jax.value_and_grad(partial(loss_fn, c, h), has_aux=True)(
             agent, tr, a, tg, ep_mb
         )
-        updates, opt_state = c.tx.update(grads, opt_state, agent)
+        updates, opt_state = tx.update(grads, opt_state, agent)
         agent = optax.apply_updates(agent, updates)
         aux["grad_norm"] = optax.tree.norm(grads)
         return (agent, opt_state), aux
@@ -324,8 +366,10 @@ def update_metrics(c: Components, runner: RunnerState, traj: Transition, aux, ag
     }
 
 
-def update(c: Components, runner: RunnerState) -> tuple[RunnerState, dict]:
-    """One PPO update: a rollout of ``num_steps``, GAE, then :func:`sgd_epochs`."""
+def update(c: Components, runner: RunnerState, h: Hyper | None = None):
+    """One PPO update: a rollout of ``num_steps``, GAE, then :func:`sgd_epochs`; returns
+    ``(runner, metrics)``. ``h`` defaults to the config's :func:`hyper`."""
+    h = hyper(c.config) if h is None else h
     T, B = c.config.num_steps, c.config.num_envs
     key, k_roll, k_perm = jax.random.split(runner.key, 3)
     env_params = runner.env_params
@@ -335,7 +379,7 @@ def update(c: Components, runner: RunnerState) -> tuple[RunnerState, dict]:
     adv, targets = gae(traj, c.config.gamma, c.config.gae_lambda)
     data = jax.tree.map(lambda x: x.reshape((T * B, *x.shape[2:])), (traj, adv, targets))
     agent, opt_state, aux = sgd_epochs(
-        c, runner.agent, runner.opt_state, data, runner.env_params, k_perm
+        c, h, runner.agent, runner.opt_state, data, runner.env_params, k_perm
     )
     metrics = update_metrics(c, runner, traj, aux, agent)
     runner = runner._replace(agent=agent, opt_state=opt_state, key=key, update=runner.update + 1)
@@ -346,7 +390,8 @@ def make_trainer(config: TrainConfig):
     """Returns ``(init(key) -> RunnerState, update(runner) -> (runner, metrics))``.
 
     ``update`` is one PPO update (rollout, GAE, epochs of minibatch steps); ``train`` of
-    :func:`make_train` scans it ``num_updates`` times. Both are pure.
+    :func:`make_train` scans it ``num_updates`` times. Both are pure, and both take an
+    optional last argument, a :class:`Hyper` (default: the config's own values).
     """
     c = components(config)
     return partial(init_runner, c), partial(update, c)

@@ -1,0 +1,364 @@
+"""Hyperparameter sweeps: a grid of seeds and hyperparameters trained as one vmapped,
+jitted program (``python -m jaxplatoon sweep``).
+
+The members of a :class:`Sweep` are every combination of the grid's values, each with
+every seed. They share the static configuration (controller, QP method, estimator, batch
+and network sizes), so one compiled program trains them all: the swept values are
+:class:`~jaxplatoon.ppo.train.Hyper` arrays with a leading member axis, the runner states
+are stacked on the same axis, and ``jax.vmap`` maps the trainer's ``init`` and ``update``
+over both. A member trains as ``train_run`` would train its own config and seed (to float
+round-off: the batched matrix products may round differently).
+
+A sweep directory holds
+- ``sweep.json``: the base config, the grid and the seeds; ``members.json``: every
+  member's seed and values;
+- ``metrics.jsonl``: one object per update, each metric a list over the members;
+- ``checkpoints/<update>/``: the stacked runner states (resumed like ``train``);
+- ``summary.json``, ``summary.md``: the members ranked by :func:`summarize`;
+- ``best/``: the best member as a complete run directory of its own (``config.json``, its
+  checkpoint, ``metrics.jsonl``, training curve, ``eval.json``, ``eval.md``,
+  ``status.json``), which ``evaluate --run-dir`` and :func:`~jaxplatoon.ppo.checkpoint.
+  load_run` read;
+- ``status.json`` once all of the above is in place.
+
+Example (two learning rates x two entropy coefficients x two seeds, one program)::
+
+    sweep = Sweep(base, grid=(("lr", (1e-4, 3e-4)), ("ent_coef", (0.0, 0.01))), seeds=(0, 1))
+    runner, rows, summary = sweep_run(sweep, "runs/sweep")
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxplatoon.config import config_from_dict, config_to_dict
+from jaxplatoon.io import atomic_write_text, markdown_table
+from jaxplatoon.ppo.checkpoint import Checkpoints, write_config
+from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.train import Hyper, hyper, make_chunk, make_trainer
+
+SWEEPABLE = Hyper._fields  # lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_*, tau
+
+
+def member_config(base: TrainConfig, values: dict) -> TrainConfig:
+    """``base`` with a member's values (``tau`` is the platoon's CBF time headway)."""
+    values = dict(values)
+    cfg = base
+    if "tau" in values:
+        cfg = cfg.replace(platoon=cfg.platoon.replace(tau=values.pop("tau")))
+    return cfg.replace(**values)
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    """A grid over :data:`SWEEPABLE` hyperparameters, crossed with seeds. Validated when
+    built: every member's config must be valid (the error names the member's values)."""
+
+    base: TrainConfig
+    grid: tuple = ()  # ((name, (value, ...)), ...) in order; members vary the last fastest
+    seeds: tuple = (0,)
+
+    def __post_init__(self):
+        grid = tuple((str(n), tuple(float(v) for v in vs)) for n, vs in self.grid)
+        object.__setattr__(self, "grid", grid)
+        object.__setattr__(self, "seeds", tuple(self.seeds))
+        names = [n for n, _ in grid]
+        for n, vs in grid:
+            if n not in SWEEPABLE:
+                raise ValueError(f"cannot sweep {n!r}: sweepable are {', '.join(SWEEPABLE)}")
+            if not vs:
+                raise ValueError(f"the grid gives {n!r} no values")
+        if len(set(names)) != len(names):
+            raise ValueError(f"a hyperparameter appears twice in the grid: {names}")
+        if not self.seeds or not all(isinstance(s, int) for s in self.seeds):
+            raise ValueError(f"seeds must be one or more integers, got {self.seeds!r}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds repeat: {self.seeds}")
+        for values in self.points():
+            try:
+                member_config(self.base, values)
+            except ValueError as err:
+                raise ValueError(f"sweep member {values}: {err}") from None
+
+    def points(self) -> list[dict]:
+        """Every combination of the grid's values."""
+        names = [n for n, _ in self.grid]
+        return [
+            dict(zip(names, p, strict=True)) for p in itertools.product(*dict(self.grid).values())
+        ]
+
+    def members(self) -> list[dict]:
+        """``{"member", "seed", <values>}`` for every point and seed, seeds fastest."""
+        return [
+            {"member": i, "seed": seed, **values}
+            for i, (values, seed) in enumerate(itertools.product(self.points(), self.seeds))
+        ]
+
+    def to_dict(self) -> dict:
+        return {
+            "base": config_to_dict(self.base),
+            "grid": [[n, list(vs)] for n, vs in self.grid],
+            "seeds": list(self.seeds),
+        }
+
+    @classmethod
+    def from_dict(cls, doc, where: str = "sweep") -> Sweep:
+        if not isinstance(doc, dict) or set(doc) != {"base", "grid", "seeds"}:
+            raise ValueError(f"{where}: expected the keys 'base', 'grid' and 'seeds'")
+        base = config_from_dict(TrainConfig, doc["base"], where=where)
+        try:
+            return cls(base, tuple((n, tuple(vs)) for n, vs in doc["grid"]), tuple(doc["seeds"]))
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{where}: {err}") from None
+
+
+def member_hyper(sweep: Sweep) -> tuple[Hyper, Hyper]:
+    """``(hyper, in_axes)``: swept fields as (members,) float32 arrays (axis 0), the rest
+    the base config's own values (axis None, folded into the program as in ``train``)."""
+    base, members = hyper(sweep.base), sweep.members()
+    swept = {n for n, _ in sweep.grid}
+    values, axes = {}, {}
+    for name in SWEEPABLE:
+        if name in swept:
+            values[name] = jnp.asarray([m[name] for m in members], jnp.float32)
+            axes[name] = 0
+        else:
+            values[name], axes[name] = getattr(base, name), None
+    return Hyper(**values), Hyper(**axes)
+
+
+def make_sweep_trainer(sweep: Sweep):
+    """``(init() -> runner, update(runner) -> (runner, metrics))`` over every member at once:
+    the trainer's ``init`` and ``update`` vmapped over the members' keys and
+    :func:`member_hyper`. Every leaf of the runner and the metrics has a leading member axis."""
+    init, update = make_trainer(sweep.base)
+    h, axes = member_hyper(sweep)
+    seeds = [m["seed"] for m in sweep.members()]
+
+    def init_all():
+        keys = jnp.stack([jax.random.key(s) for s in seeds])
+        return jax.vmap(init, in_axes=(0, axes))(keys, h)
+
+    def update_all(runner):
+        return jax.vmap(update, in_axes=(0, axes))(runner, h)
+
+    return init_all, update_all
+
+
+def summarize(sweep: Sweep, rows: list[dict]) -> list[dict]:
+    """The members ranked by safety, then return, over the last quarter of the updates
+    (at least one): fewest collisions first, then the highest mean episode return (the
+    mean over every episode finished in that window), then fewest infeasible QPs. Each
+    entry holds the member's seed and values, those figures, its collisions over the whole
+    run and its smallest CAV barrier h_c in the window, and its ``rank`` (1 = best)."""
+    window = rows[-max(1, len(rows) // 4) :]
+    out = []
+    for m in sweep.members():
+        j = m["member"]
+        episodes = sum(r["episodes"][j] for r in window)
+        ret = sum(r["mean_return"][j] * r["episodes"][j] for r in window)
+        out.append(
+            {
+                **m,
+                "final_return": ret / episodes if episodes else math.nan,
+                "final_episodes": int(episodes),
+                "final_collisions": int(sum(r["collisions"][j] for r in window)),
+                "final_infeasible": int(sum(r["infeasible"][j] for r in window)),
+                "final_min_h_cav": float(min(r["min_h_cav"][j] for r in window)),
+                "collisions": int(sum(r["collisions"][j] for r in rows)),
+            }
+        )
+    out.sort(
+        key=lambda e: (
+            e["final_collisions"],
+            -e["final_return"] if not math.isnan(e["final_return"]) else math.inf,
+            e["final_infeasible"],
+            e["member"],
+        )
+    )
+    for rank, e in enumerate(out, 1):
+        e["rank"] = rank
+    return out
+
+
+def summary_markdown(sweep: Sweep, summary: list[dict], updates: int) -> str:
+    names = [n for n, _ in sweep.grid]
+    window = max(1, updates // 4)
+    cols = ["rank", "member", "seed", *names, "return", "collisions", "infeasible"]
+    cols += ["min h_c (m)", "collisions (run)"]
+    rows = [
+        [
+            e["rank"],
+            e["member"],
+            e["seed"],
+            *[f"{e[n]:g}" for n in names],
+            f"{e['final_return']:.1f}",
+            e["final_collisions"],
+            e["final_infeasible"],
+            f"{e['final_min_h_cav']:.3f}",
+            e["collisions"],
+        ]
+        for e in summary
+    ]
+    return (
+        "\n".join(
+            [
+                f"# Sweep of {sweep.base.controller}: {len(summary)} members",
+                "",
+                f"Return, collisions, infeasible QPs and min h_c over the last {window} of "
+                f"{updates} updates; ranked by collisions, then return, then infeasible QPs. "
+                "The best member is in `best/`.",
+                "",
+                markdown_table(cols, rows),
+            ]
+        )
+        + "\n"
+    )
+
+
+def _member(tree, j: int):
+    return jax.tree.map(lambda x: x[j], tree)
+
+
+def _write_best(sweep: Sweep, runner, rows, entry, run_dir: Path, evaluate: bool, report):
+    """``run_dir/best``: the best member as a run directory of its own, built beside it and
+    then renamed into place (a rerun replaces it with the same content)."""
+    from jaxplatoon.ppo.run import finish_run
+
+    j = entry["member"]
+    cfg = member_config(sweep.base, {n: entry[n] for n, _ in sweep.grid})
+    member_rows = [{k: (v[j] if isinstance(v, list) else v) for k, v in r.items()} for r in rows]
+    tmp = run_dir / "best.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    write_config(tmp, cfg, entry["seed"])
+    atomic_write_text(tmp / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in member_rows))
+    member_runner = _member(runner, j)
+    Checkpoints(tmp / "checkpoints").save(len(rows), member_runner)
+    if evaluate:
+        finish_run(cfg, member_runner, member_rows, tmp, report=report)
+    best = run_dir / "best"
+    if best.exists():
+        shutil.rmtree(best)
+    tmp.rename(best)
+
+
+def sweep_run(
+    sweep: Sweep,
+    run_dir,
+    *,
+    progress=None,
+    report=print,
+    stop_after_updates: int | None = None,
+    evaluate_at_end: bool = True,
+    mesh=None,
+):
+    """Train (or resume) every member of ``sweep`` into ``run_dir``; returns
+    ``(runner, metrics_rows, summary)``, ``runner`` stacked over the members.
+
+    Args:
+      progress: ``progress(update, row)`` after every chunk; ``row`` has num_updates,
+        env_steps (per member), members, mean_return (mean over members), best_return,
+        collisions (all members, this chunk) and steps_per_s (all members).
+      report: ``report(message)`` for events (resume, damaged checkpoints, the summary).
+      stop_after_updates: end early, leaving a resumable directory.
+      evaluate_at_end: evaluate the best member (``best/eval.md``) before marking it done.
+      mesh: a :func:`jaxplatoon.ppo.sharding.member_mesh` to split the members over its
+        devices; the number of members must split evenly.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    spec_path = run_dir / "sweep.json"
+    if spec_path.exists():
+        try:
+            old = Sweep.from_dict(json.loads(spec_path.read_text()), where=str(spec_path))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{spec_path}: not valid JSON ({err})") from None
+        if old != sweep:
+            raise ValueError(f"{run_dir} holds a different sweep; choose another --run-dir")
+    else:
+        atomic_write_text(spec_path, json.dumps(sweep.to_dict(), indent=2))
+    members = sweep.members()
+    atomic_write_text(run_dir / "members.json", json.dumps(members, indent=2))
+
+    config = sweep.base
+    init, update = make_sweep_trainer(sweep)
+    run_chunk = jax.jit(make_chunk(update, config.updates_per_chunk))
+    ckpts = Checkpoints(run_dir / "checkpoints")
+    metrics_path = run_dir / "metrics.jsonl"
+    rows: list[dict] = []
+    done, restored = ckpts.restore_newest(jax.eval_shape(init), report)
+    ckpts.set_aside(done, report)
+    runner = jax.jit(init)() if restored is None else restored
+    if restored is not None:
+        if metrics_path.exists():
+            rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
+            rows = [r for r in rows if r["update"] <= done]
+        report(f"resumed {run_dir} at update {done}/{config.num_updates}")
+    if mesh is not None:
+        from jaxplatoon.ppo.sharding import shard_members
+
+        runner = shard_members(runner, mesh)
+
+    total, t_start = config.num_updates, time.perf_counter()
+    while done < total:
+        if stop_after_updates is not None and done >= stop_after_updates:
+            return runner, rows, None
+        n = min(config.updates_per_chunk, total - done)
+        t0 = time.perf_counter()
+        runner, m = run_chunk(runner, n)
+        m = jax.device_get(m)  # leaves (size, members); rows n onwards unused
+        dt = time.perf_counter() - t0
+        new = [{k: np.asarray(v[i]).tolist() for k, v in m.items()} for i in range(n)]
+        for r in new:
+            r["update"] = int(r["update"][0])
+        rows += new
+        done += n
+        atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+        ckpts.save(done, runner)
+        if progress is not None:
+            eps = np.sum([r["episodes"] for r in new], axis=0)
+            ret = np.sum([np.multiply(r["mean_return"], r["episodes"]) for r in new], axis=0)
+            ret = np.where(eps > 0, ret / np.maximum(eps, 1), np.nan)
+            progress(
+                done,
+                {
+                    "num_updates": total,
+                    "env_steps": done * config.batch_size,
+                    "members": len(members),
+                    "mean_return": float(np.nanmean(ret)) if np.any(eps > 0) else None,
+                    "best_return": float(np.nanmax(ret)) if np.any(eps > 0) else None,
+                    "collisions": int(sum(np.sum(r["collisions"]) for r in new)),
+                    "steps_per_s": n * config.batch_size * len(members) / dt,
+                    "elapsed_s": time.perf_counter() - t_start,
+                },
+            )
+    summary = summarize(sweep, rows)
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+    md = summary_markdown(sweep, summary, len(rows))
+    atomic_write_text(run_dir / "summary.md", md)
+    report(md)
+    _write_best(sweep, runner, rows, summary[0], run_dir, evaluate_at_end, report)
+    atomic_write_text(
+        run_dir / "status.json",
+        json.dumps(
+            {
+                "complete": True,
+                "updates": len(rows),
+                "members": len(members),
+                "best": summary[0]["member"],
+            },
+            indent=2,
+        ),
+    )
+    return runner, rows, summary

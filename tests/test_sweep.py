@@ -1,0 +1,154 @@
+"""Sweeps: every member of the one vmapped program trains as its own config would, the run
+directory resumes, ranks the members and holds the best one as a run of its own."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxplatoon import cli
+from jaxplatoon.ppo import TrainConfig, make_train
+from jaxplatoon.ppo.checkpoint import load_run
+from jaxplatoon.ppo.sweep import SWEEPABLE, Sweep, member_config, summarize, sweep_run
+
+BASE = TrainConfig(
+    controller="safe_rl",
+    num_envs=4,
+    num_steps=32,
+    total_timesteps=4 * 32 * 2,
+    update_epochs=1,
+    num_minibatches=2,
+    qp_method="exact",
+    updates_per_chunk=1,
+)
+# two values of lr and tau, and one value away from the base for every other field, so
+# that every swept field is traced data in the program
+GRID = (
+    ("lr", (3e-4, 1e-3)),
+    ("tau", (0.3, 0.5)),
+    ("ent_coef", (0.05,)),
+    ("clip_eps", (0.1,)),
+    ("vf_coef", (1.0,)),
+    ("init_log_std", (-0.5,)),
+    ("init_k_cbf", (2.0,)),
+    ("init_k_feas", (5.0,)),
+)
+QUIET = {"report": lambda s: None}
+
+
+def _close(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
+
+
+def test_every_swept_field_reaches_the_program_and_members_train_as_their_own_config(tmp_path):
+    assert {n for n, _ in GRID} == set(SWEEPABLE)
+    sweep = Sweep(BASE, GRID, seeds=(0, 1))
+    members = sweep.members()
+    assert len(members) == 8 and [m["seed"] for m in members[:2]] == [0, 1]
+    runner, rows, summary = sweep_run(sweep, tmp_path / "s", evaluate_at_end=False, **QUIET)
+    # the last member (lr 1e-3, tau 0.5, seed 1) against its config trained on its own
+    last = members[-1]
+    cfg = member_config(BASE, {k: v for k, v in last.items() if k not in ("member", "seed")})
+    assert cfg.platoon.tau == 0.5 and cfg.init_k_cbf == 2.0 and cfg.lr == 1e-3
+    alone, m_alone = jax.jit(make_train(cfg))(jax.random.key(last["seed"]))
+    _close(
+        jax.tree.map(lambda x: x[-1], (runner.agent, runner.env_params.tau)),
+        (alone.agent, alone.env_params.tau),
+    )
+    for k in ("mean_step_reward", "min_h_cav", "k_cav", "entropy"):
+        np.testing.assert_allclose(
+            [r[k][-1] for r in rows], np.asarray(m_alone[k]), rtol=1e-4, atol=1e-5, err_msg=k
+        )
+    # the values differ between members where the grid differs: lr and tau both matter
+    kernels = np.asarray(runner.agent["actor"]["params"]["Dense_0"]["kernel"])
+    assert not np.allclose(kernels[0], kernels[2])  # tau 0.3 vs 0.5 (lr 3e-4, seed 0)
+    assert not np.allclose(kernels[0], kernels[4])  # lr 3e-4 vs 1e-3 (tau 0.3, seed 0)
+    assert [(m["lr"], m["tau"], m["seed"]) for m in (members[2], members[4])] == [
+        (3e-4, 0.5, 0),
+        (1e-3, 0.3, 0),
+    ]
+    # the summary is a ranking of every member by collisions, then return
+    assert sorted(e["member"] for e in summary) == list(range(8))
+    keys = [(e["final_collisions"], -e["final_return"]) for e in summary]
+    assert keys == sorted(keys) and [e["rank"] for e in summary] == list(range(1, 9))
+
+
+def test_sweep_resumes_ranks_and_keeps_the_best_member_as_a_run(tmp_path, capsys, monkeypatch):
+    """Interrupted after one update (API), resumed to the end through the CLI, against an
+    uninterrupted run; the best member is a run directory of its own."""
+    sweep = Sweep(BASE, (("lr", (3e-4, 3e-3)),), seeds=(0,))
+    monkeypatch.chdir(tmp_path)
+    _, part, none = sweep_run(sweep, "cli", stop_after_updates=1, evaluate_at_end=False, **QUIET)
+    assert none is None and len(part) == 1 and not (tmp_path / "cli" / "status.json").exists()
+    args = ["sweep", "--controller", "safe_rl", "--qp", "exact", "--total-timesteps", "256"]
+    args += ["--num-envs", "4", "--num-steps", "32", "--update-epochs", "1"]
+    args += ["--num-minibatches", "2", "--updates-per-chunk", "1", "--preset", "fast"]
+    args += ["--grid", "lr=3e-4,3e-3", "--run-dir", "cli"]
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    assert "2 members" in out and "resumed cli at update 1/2" in out and "done: cli" in out
+    runner, rows, summary = sweep_run(sweep, "whole", evaluate_at_end=False, **QUIET)
+    cli_rows = [json.loads(line) for line in (tmp_path / "cli" / "metrics.jsonl").open()]
+    assert len(cli_rows) == 2
+    for a, b in zip(rows, cli_rows, strict=True):
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    # the best member: a complete run directory that load_run restores to its slice
+    best = summary[0]
+    assert (
+        json.loads((tmp_path / "cli" / "summary.json").read_text())[0]["member"] == best["member"]
+    )
+    cfg, restored = load_run(tmp_path / "cli" / "best")
+    assert cfg.lr == best["lr"] and int(restored.update) == 2
+    _close(restored.agent, jax.tree.map(lambda x: x[best["member"]], runner.agent))
+    for name in ("eval.md", "training_curve.png", "status.json", "metrics.jsonl"):
+        assert (tmp_path / "cli" / "best" / name).stat().st_size > 0, name
+    assert "| rank |" in (tmp_path / "cli" / "summary.md").read_text()
+    # complete: the CLI prints the summary instead of training again
+    assert cli.main(args) == 0 and "is complete" in capsys.readouterr().out
+    # another sweep in the same directory is refused
+    with pytest.raises(ValueError, match="different sweep"):
+        sweep_run(Sweep(BASE, (("lr", (1e-4,)),)), "whole", **QUIET)
+
+
+def test_a_hand_built_summary_ranks_safety_before_return():
+    sweep = Sweep(BASE, (("lr", (1e-4, 2e-4, 3e-4)),))
+    row = {
+        "update": 1,
+        "episodes": [2, 2, 0],
+        "mean_return": [-10.0, -5.0, 0.0],  # member 1 best return but one collision
+        "collisions": [0, 1, 0],
+        "infeasible": [0, 0, 3],
+        "min_h_cav": [0.5, -0.1, 0.2],
+    }
+    s = summarize(sweep, [row])
+    assert [e["member"] for e in s] == [0, 2, 1]  # member 2: no episode, so no return
+    assert s[0]["final_return"] == -10.0 and np.isnan(s[1]["final_return"])
+    assert s[2]["final_collisions"] == 1 and s[2]["final_min_h_cav"] == -0.1
+
+
+@pytest.mark.parametrize(
+    ("grid", "seeds", "match"),
+    [
+        ((("num_envs", (4.0,)),), (0,), "cannot sweep 'num_envs'"),
+        ((("lr", ()),), (0,), "no values"),
+        ((("lr", (1e-4,)), ("lr", (2e-4,))), (0,), "appears twice"),
+        ((("lr", (-1.0,)),), (0,), "lr"),
+        ((("init_k_cbf", (20.0,)),), (0,), "init_k_cbf"),
+        ((("tau", (0.0,)),), (0,), "tau"),
+        ((), (0, 0), "seeds repeat"),
+        ((), (), "seeds must be"),
+    ],
+)
+def test_bad_sweeps_are_refused_with_a_message_naming_the_problem(grid, seeds, match):
+    with pytest.raises(ValueError, match=match):
+        Sweep(BASE, grid, seeds)
+
+
+def test_cli_sweep_bad_grid_gives_one_line_and_exit_code_2(capsys):
+    assert cli.main(["sweep", "--grid", "lr"]) == 2
+    assert "expected NAME=V1,V2" in capsys.readouterr().err
+    assert cli.main(["sweep", "--grid", "gamma=0.9"]) == 2
+    assert "cannot sweep 'gamma'" in capsys.readouterr().err
