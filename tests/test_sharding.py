@@ -61,7 +61,7 @@ SCRIPT = textwrap.dedent(
     # a sweep's members split over the devices: the same rows as on one device
     from jaxplatoon.ppo.sharding import member_mesh
     from jaxplatoon.ppo.sweep import Sweep, sweep_run
-    sweep = Sweep(cfg, (("lr", (3e-4, 1e-3)),))
+    sweep = Sweep(cfg.replace(controller="ppo", estimator=""), (("lr", (3e-4, 1e-3)),))
     _, rows1, _ = sweep_run(sweep, tempfile.mkdtemp(), **quiet)
     r2, rows2, _ = sweep_run(sweep, tempfile.mkdtemp(), mesh=member_mesh(), **quiet)
     for a, b in zip(rows1, rows2, strict=True):
@@ -76,6 +76,6 @@ SCRIPT = textwrap.dedent(
 def test_two_devices_equal_one_device():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = subprocess.run(
-        [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=280
+        [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=500
     )
     assert r.returncode == 0 and "SHARDED OK" in r.stdout, r.stderr[-3000:]

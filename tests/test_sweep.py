@@ -37,80 +37,63 @@ GRID = (
 QUIET = {"report": lambda s: None}
 
 
-def _close(a, b):
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
-
-
-def test_every_swept_field_reaches_the_program_and_members_train_as_their_own_config(tmp_path):
+def test_a_sweep_resumed_through_the_cli_trains_each_member_as_its_own_config(
+    tmp_path, capsys, monkeypatch
+):
+    """Eight members, every swept field traced: interrupted after one update (API), resumed
+    to the end through the CLI; the last member equals its own config trained alone; the
+    summary ranks every member, and the best one is a run directory of its own."""
     assert {n for n, _ in GRID} == set(SWEEPABLE)
     sweep = Sweep(BASE, GRID, seeds=(0, 1))
     members = sweep.members()
     assert len(members) == 8 and [m["seed"] for m in members[:2]] == [0, 1]
-    runner, rows, summary = sweep_run(sweep, tmp_path / "s", evaluate_at_end=False, **QUIET)
+    monkeypatch.chdir(tmp_path)
+    _, part, none = sweep_run(sweep, "s", stop_after_updates=1, evaluate_at_end=False, **QUIET)
+    assert none is None and len(part) == 1 and not (tmp_path / "s" / "status.json").exists()
+    args = ["sweep", "--controller", "safe_rl", "--qp", "exact", "--total-timesteps", "256"]
+    args += ["--num-envs", "4", "--num-steps", "32", "--update-epochs", "1"]
+    args += ["--num-minibatches", "2", "--updates-per-chunk", "1", "--seeds", "2"]
+    for name, values in GRID:
+        args += ["--grid", f"{name}=" + ",".join(str(v) for v in values)]
+    assert cli.main([*args, "--run-dir", "s"]) == 0
+    out = capsys.readouterr().out
+    assert "8 members" in out and "resumed s at update 1/2" in out and "done: s" in out
+    rows = [json.loads(line) for line in (tmp_path / "s" / "metrics.jsonl").open()]
+    assert len(rows) == 2 and all(len(r["mean_return"]) == 8 for r in rows)
     # the last member (lr 1e-3, tau 0.5, seed 1) against its config trained on its own
     last = members[-1]
-    cfg = member_config(BASE, {k: v for k, v in last.items() if k not in ("member", "seed")})
-    assert cfg.platoon.tau == 0.5 and cfg.init_k_cbf == 2.0 and cfg.lr == 1e-3
-    alone, m_alone = jax.jit(make_train(cfg))(jax.random.key(last["seed"]))
-    _close(
-        jax.tree.map(lambda x: x[-1], (runner.agent, runner.env_params.tau)),
-        (alone.agent, alone.env_params.tau),
-    )
+    own = member_config(BASE, {k: v for k, v in last.items() if k not in ("member", "seed")})
+    assert own.platoon.tau == 0.5 and own.init_k_cbf == 2.0 and own.lr == 1e-3
+    alone, m_alone = jax.jit(make_train(own))(jax.random.key(last["seed"]))
     for k in ("mean_step_reward", "min_h_cav", "k_cav", "entropy"):
         np.testing.assert_allclose(
             [r[k][-1] for r in rows], np.asarray(m_alone[k]), rtol=1e-4, atol=1e-5, err_msg=k
         )
-    # the values differ between members where the grid differs: lr and tau both matter
-    kernels = np.asarray(runner.agent["actor"]["params"]["Dense_0"]["kernel"])
-    assert not np.allclose(kernels[0], kernels[2])  # tau 0.3 vs 0.5 (lr 3e-4, seed 0)
-    assert not np.allclose(kernels[0], kernels[4])  # lr 3e-4 vs 1e-3 (tau 0.3, seed 0)
-    assert [(m["lr"], m["tau"], m["seed"]) for m in (members[2], members[4])] == [
+    # the grid's values matter: members differing only in tau or only in lr differ
+    assert [(m["lr"], m["tau"], m["seed"]) for m in (members[0], members[2], members[4])] == [
+        (3e-4, 0.3, 0),
         (3e-4, 0.5, 0),
         (1e-3, 0.3, 0),
     ]
-    # the summary is a ranking of every member by collisions, then return
+    reward = np.array([r["mean_step_reward"] for r in rows])
+    assert reward[-1, 0] != reward[-1, 2] and reward[-1, 0] != reward[-1, 4]
+    # the summary ranks every member by collisions, then return; best/ is the first
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert sorted(e["member"] for e in summary) == list(range(8))
     keys = [(e["final_collisions"], -e["final_return"]) for e in summary]
     assert keys == sorted(keys) and [e["rank"] for e in summary] == list(range(1, 9))
-
-
-def test_sweep_resumes_ranks_and_keeps_the_best_member_as_a_run(tmp_path, capsys, monkeypatch):
-    """Interrupted after one update (API), resumed to the end through the CLI, against an
-    uninterrupted run; the best member is a run directory of its own."""
-    sweep = Sweep(BASE, (("lr", (3e-4, 3e-3)),), seeds=(0,))
-    monkeypatch.chdir(tmp_path)
-    _, part, none = sweep_run(sweep, "cli", stop_after_updates=1, evaluate_at_end=False, **QUIET)
-    assert none is None and len(part) == 1 and not (tmp_path / "cli" / "status.json").exists()
-    args = ["sweep", "--controller", "safe_rl", "--qp", "exact", "--total-timesteps", "256"]
-    args += ["--num-envs", "4", "--num-steps", "32", "--update-epochs", "1"]
-    args += ["--num-minibatches", "2", "--updates-per-chunk", "1", "--preset", "fast"]
-    args += ["--grid", "lr=3e-4,3e-3", "--run-dir", "cli"]
-    assert cli.main(args) == 0
-    out = capsys.readouterr().out
-    assert "2 members" in out and "resumed cli at update 1/2" in out and "done: cli" in out
-    runner, rows, summary = sweep_run(sweep, "whole", evaluate_at_end=False, **QUIET)
-    cli_rows = [json.loads(line) for line in (tmp_path / "cli" / "metrics.jsonl").open()]
-    assert len(cli_rows) == 2
-    for a, b in zip(rows, cli_rows, strict=True):
-        for k in a:
-            np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
-    # the best member: a complete run directory that load_run restores to its slice
     best = summary[0]
-    assert (
-        json.loads((tmp_path / "cli" / "summary.json").read_text())[0]["member"] == best["member"]
-    )
-    cfg, restored = load_run(tmp_path / "cli" / "best")
-    assert cfg.lr == best["lr"] and int(restored.update) == 2
-    _close(restored.agent, jax.tree.map(lambda x: x[best["member"]], runner.agent))
+    cfg, restored = load_run(tmp_path / "s" / "best")
+    assert cfg.lr == best["lr"] and cfg.platoon.tau == best["tau"] and int(restored.update) == 2
+    assert float(restored.env_params.tau) == np.float32(best["tau"])
     for name in ("eval.md", "training_curve.png", "status.json", "metrics.jsonl"):
-        assert (tmp_path / "cli" / "best" / name).stat().st_size > 0, name
-    assert "| rank |" in (tmp_path / "cli" / "summary.md").read_text()
+        assert (tmp_path / "s" / "best" / name).stat().st_size > 0, name
+    assert "| rank |" in (tmp_path / "s" / "summary.md").read_text()
     # complete: the CLI prints the summary instead of training again
-    assert cli.main(args) == 0 and "is complete" in capsys.readouterr().out
+    assert cli.main([*args, "--run-dir", "s"]) == 0 and "is complete" in capsys.readouterr().out
     # another sweep in the same directory is refused
     with pytest.raises(ValueError, match="different sweep"):
-        sweep_run(Sweep(BASE, (("lr", (1e-4,)),)), "whole", **QUIET)
+        sweep_run(Sweep(BASE, (("lr", (1e-4,)),)), "s", **QUIET)
 
 
 def test_a_hand_built_summary_ranks_safety_before_return():

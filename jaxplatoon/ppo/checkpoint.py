@@ -96,6 +96,15 @@ class Checkpoints:
         self._mgr.reload()
 
 
+def saved_steps(root) -> list[int]:
+    """The steps of the finalised checkpoints under ``root`` (none if it does not exist),
+    read from the folder names without opening orbax or creating anything."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted(int(p.name) for p in root.iterdir() if p.is_dir() and p.name.isdigit())
+
+
 def read_config(run_dir) -> tuple[TrainConfig, int]:
     """``(config, seed)`` from ``run_dir/config.json``; a clear ``ValueError`` naming the
     file and the field when it is missing, unreadable or invalid."""

@@ -10,9 +10,11 @@ A run directory holds
 
 Every file is replaced atomically (temporary file, then rename) and orbax finalises a
 checkpoint directory only once it is complete, so an interrupted run never leaves a
-half-written file. Resuming restores the newest checkpoint that restores and replays the
-remaining updates exactly: the run ends with the parameters and metrics of an
-uninterrupted one.
+half-written file. Before anything is allocated, the chunk is compiled and XLA's estimate
+of its memory is checked against the device's (:mod:`jaxplatoon.ppo.memory`): a
+configuration that cannot fit fails at once, with the estimate. Resuming restores the
+newest checkpoint that restores and replays the remaining updates exactly: the run ends
+with the parameters and metrics of an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -25,8 +27,9 @@ import jax
 import numpy as np
 
 from jaxplatoon.io import atomic_write_text
-from jaxplatoon.ppo.checkpoint import Checkpoints, read_config, write_config
+from jaxplatoon.ppo.checkpoint import Checkpoints, read_config, saved_steps, write_config
 from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.memory import abstract_on, preflight
 from jaxplatoon.ppo.train import make_chunk, make_trainer, trained_policy
 
 
@@ -60,23 +63,33 @@ def train_run(
         restore on any number of devices.
     """
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if (run_dir / "config.json").exists():
+    fresh = not (run_dir / "config.json").exists()
+    if not fresh:
         old, old_seed = read_config(run_dir)
         if old != config or old_seed != seed:
             raise ValueError(
                 f"{run_dir} holds a run with a different configuration; choose another --run-dir"
             )
-    else:
-        write_config(run_dir, config, seed)
 
     init, update = make_trainer(config)
     run_chunk = jax.jit(make_chunk(update, config.updates_per_chunk))
-    ckpts = Checkpoints(run_dir / "checkpoints")
     key = jax.random.key(seed)
+    abstract = jax.eval_shape(init, key)
+    if max(saved_steps(run_dir / "checkpoints"), default=0) < config.num_updates:
+        placed = abstract  # checked before anything is allocated or written
+        if mesh is not None:
+            from jaxplatoon.ppo.sharding import runner_shardings
+
+            placed = abstract_on(abstract, runner_shardings(config, mesh, abstract))
+        what = f"training {config.controller} on {config.num_envs} platoons"
+        preflight(run_chunk, placed, config.updates_per_chunk, what, report, mesh)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if fresh:
+        write_config(run_dir, config, seed)
+    ckpts = Checkpoints(run_dir / "checkpoints")
     metrics_path = run_dir / "metrics.jsonl"
     rows: list[dict] = []
-    done_updates, restored = ckpts.restore_newest(jax.eval_shape(init, key), report)
+    done_updates, restored = ckpts.restore_newest(abstract, report)
     ckpts.set_aside(done_updates, report)
     runner = jax.jit(init)(key) if restored is None else restored
     if restored is not None:

@@ -43,8 +43,9 @@ import numpy as np
 
 from jaxplatoon.config import config_from_dict, config_to_dict
 from jaxplatoon.io import atomic_write_text, markdown_table
-from jaxplatoon.ppo.checkpoint import Checkpoints, write_config
+from jaxplatoon.ppo.checkpoint import Checkpoints, saved_steps, write_config
 from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.memory import abstract_on, preflight
 from jaxplatoon.ppo.train import Hyper, hyper, make_chunk, make_trainer
 
 SWEEPABLE = Hyper._fields  # lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_*, tau
@@ -277,27 +278,36 @@ def sweep_run(
         devices; the number of members must split evenly.
     """
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     spec_path = run_dir / "sweep.json"
-    if spec_path.exists():
+    fresh = not spec_path.exists()
+    if not fresh:
         try:
             old = Sweep.from_dict(json.loads(spec_path.read_text()), where=str(spec_path))
         except json.JSONDecodeError as err:
             raise ValueError(f"{spec_path}: not valid JSON ({err})") from None
         if old != sweep:
             raise ValueError(f"{run_dir} holds a different sweep; choose another --run-dir")
-    else:
-        atomic_write_text(spec_path, json.dumps(sweep.to_dict(), indent=2))
     members = sweep.members()
-    atomic_write_text(run_dir / "members.json", json.dumps(members, indent=2))
-
     config = sweep.base
     init, update = make_sweep_trainer(sweep)
     run_chunk = jax.jit(make_chunk(update, config.updates_per_chunk))
+    abstract = jax.eval_shape(init)
+    if max(saved_steps(run_dir / "checkpoints"), default=0) < config.num_updates:
+        placed = abstract  # checked before anything is allocated or written
+        if mesh is not None:
+            from jax.sharding import NamedSharding, PartitionSpec
+
+            placed = abstract_on(abstract, NamedSharding(mesh, PartitionSpec(*mesh.axis_names)))
+        what = f"a sweep of {len(members)} members on {config.num_envs} platoons each"
+        preflight(run_chunk, placed, config.updates_per_chunk, what, report, mesh)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if fresh:
+        atomic_write_text(spec_path, json.dumps(sweep.to_dict(), indent=2))
+    atomic_write_text(run_dir / "members.json", json.dumps(members, indent=2))
     ckpts = Checkpoints(run_dir / "checkpoints")
     metrics_path = run_dir / "metrics.jsonl"
     rows: list[dict] = []
-    done, restored = ckpts.restore_newest(jax.eval_shape(init), report)
+    done, restored = ckpts.restore_newest(abstract, report)
     ckpts.set_aside(done, report)
     runner = jax.jit(init)() if restored is None else restored
     if restored is not None:

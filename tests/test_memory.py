@@ -1,0 +1,68 @@
+"""Memory known before a run: XLA's estimate of the training chunk holds the runner state
+exactly, grows with the platoons, and a run that cannot fit fails before it allocates or
+writes anything, with the estimate (API and CLI; sweeps run the same check)."""
+
+import jax
+import numpy as np
+import pytest
+
+from jaxplatoon import cli
+from jaxplatoon.ppo import TrainConfig, make_chunk, make_trainer, memory
+from jaxplatoon.ppo.checkpoint import _key_data
+from jaxplatoon.ppo.run import train_run
+
+CFG = TrainConfig(
+    controller="ppo",
+    num_envs=8,
+    num_steps=16,
+    total_timesteps=8 * 16 * 2,
+    update_epochs=1,
+    num_minibatches=2,
+    updates_per_chunk=2,
+)
+
+
+def _estimate(cfg):
+    init, update = make_trainer(cfg)
+    abstract = jax.eval_shape(init, jax.random.key(0))
+    state = sum(
+        int(np.prod(x.shape)) * x.dtype.itemsize
+        for x in jax.tree.leaves(jax.eval_shape(_key_data, abstract))
+    )
+    chunk = jax.jit(make_chunk(update, cfg.updates_per_chunk))
+    return memory.program_bytes(chunk.lower(abstract, 2).compile()), state
+
+
+def test_the_estimate_holds_the_runner_state_and_grows_with_the_platoons():
+    small, state_small = _estimate(CFG)
+    big, state_big = _estimate(CFG.replace(num_envs=64, total_timesteps=64 * 16 * 2))
+    # the arguments are the runner state and the int32 update count, byte for byte
+    assert small["arguments"] == state_small + 4 and big["arguments"] == state_big + 4
+    assert small["outputs"] >= state_small  # the next runner state and the metric rows
+    assert (
+        small["peak"]
+        == sum(small[k] for k in ("arguments", "outputs", "temporaries", "code")) - small["aliased"]
+    )
+    # the trajectory and the per-platoon state grow with the platoons; the networks do not
+    assert big["temporaries"] > 4 * small["temporaries"] and big["peak"] > 2 * small["peak"]
+
+
+def test_a_run_that_cannot_fit_fails_before_it_starts_with_the_estimate(
+    tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(memory, "available_bytes", lambda device=None: 2**10)  # 1 KiB left
+    with pytest.raises(ValueError, match=r"training ppo on 8 platoons needs an estimated .* GiB"):
+        train_run(CFG, tmp_path / "run", report=lambda s: None)
+    assert not (tmp_path / "run").exists()
+    monkeypatch.chdir(tmp_path)
+    args = ["train", "--controller", "ppo", "--num-envs", "8", "--num-steps", "16"]
+    args += ["--total-timesteps", "256", "--update-epochs", "1", "--num-minibatches", "2"]
+    assert cli.main([*args, "--run-dir", "cli"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "needs an estimated" in err, err
+    assert not (tmp_path / "cli").exists()
+    # with the memory there, the same run reports its estimate and trains
+    monkeypatch.setattr(memory, "available_bytes", lambda device=None: 2**40)
+    log = []
+    _, rows = train_run(CFG, tmp_path / "run", report=log.append, evaluate_at_end=False)
+    assert len(rows) == 2 and any(line.startswith("memory: an estimated") for line in log)
