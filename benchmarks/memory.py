@@ -9,7 +9,9 @@ roughly constant amount. Then the largest number of platoons whose estimate fits
 memory budget (default 24 GiB), found by bisection on the estimate.
 
 Two layouts of the learned SI (the paper's defaults: buffer 10,000, batch 256):
-shared (one model per identified HDV position, fed by every platoon) and per-platoon
+shared (one model per identified HDV position, fed by every platoon; a step adds one row
+per platoon, so above 10,000 platoons the buffer is raised to the number of platoons,
+which ``TrainConfig`` requires) and per-platoon
 (heterogeneous drivers, one model per platoon and position, ``--heterogeneous``).
 safe_rl_si with the IPM and the fast preset's rollout (128 steps, 8 minibatches, 4 epochs),
 one update per chunk.
@@ -20,6 +22,7 @@ Run: ``python benchmarks/memory.py [--sizes 64,...] [--measure 64,256] [--budget
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -35,7 +38,11 @@ LAYOUTS = {"shared": False, "per-platoon": True}
 
 
 def config(platoons: int, heterogeneous: bool):
+    """safe_rl_si at ``platoons``; shared models above 10,000 platoons get a buffer of one
+    row per platoon (a step adds that many), the paper's 10,000 below."""
     base = PRESETS["fast"].replace(controller="safe_rl_si", updates_per_chunk=1)
+    if not heterogeneous and platoons > base.learned_si.buffer:
+        base = base.replace(learned_si=dataclasses.replace(base.learned_si, buffer=platoons))
     return base.replace(
         num_envs=platoons,
         total_timesteps=platoons * base.num_steps,
@@ -87,7 +94,7 @@ def largest_fit(het: bool, budget: int, lo: int, hi: int) -> tuple[int, dict]:
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", default="64,256,1024,4096,16384,65536")
-    ap.add_argument("--measure", default="64,256,1024")
+    ap.add_argument("--measure", default="64,1024")
     ap.add_argument("--budget-gib", type=float, default=24.0)
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -107,30 +114,22 @@ def main():
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
-        # bracket the budget between the sizes estimated, then bisect
-        under = [
-            r["platoons"]
-            for r in rows
-            if r["layout"] == layout and r["estimate_gib"] * GIB <= budget
-        ]
-        over = [
-            r["platoons"]
-            for r in rows
-            if r["layout"] == layout and r["estimate_gib"] * GIB > budget
-        ]
+        # bracket the budget (doubling past the sizes estimated if they all fit), then bisect
+        peaks = {r["platoons"]: r["estimate_gib"] * GIB for r in rows if r["layout"] == layout}
+        under = [b for b, p in peaks.items() if p <= budget]
+        over = [b for b, p in peaks.items() if p > budget]
         if not under:
             fits[layout] = None
             continue
-        hi = min(over) if over else max(under)
-        b, est = largest_fit(het, budget, max(under), hi) if over else (max(under), None)
-        fits[layout] = {
-            "platoons": b,
-            "estimate_gib": None if est is None else est["peak"] / GIB,
-            "beyond_sizes": not over,
-        }
+        while not over:
+            b = 2 * max(under)
+            (over if estimate(config(b, het))["peak"] > budget else under).append(b)
+        b, est = largest_fit(het, budget, max(under), min(over))
+        fits[layout] = {"platoons": b, "estimate_gib": est["peak"] / GIB}
         print(layout, "largest fit", fits[layout], flush=True)
     notes = (
-        "safe_rl_si (IPM, learned SI with the paper's buffer 10,000 and batch 256), fast-preset "
+        "safe_rl_si (IPM, learned SI with the paper's buffer 10,000 and batch 256; shared models "
+        "above 10,000 platoons get a buffer of one row per platoon), fast-preset "
         "rollout of 128 steps, one update per chunk. `estimate_gib`: XLA's memory analysis of "
         "the compiled chunk (what `train` checks before it starts); `state_gib`: the runner "
         "state alone; `measured_peak_rss_gib`: peak resident memory of a fresh process that "
@@ -138,8 +137,7 @@ def main():
         f"Largest number of platoons whose estimate fits in {args.budget_gib:g} GiB: "
         + "; ".join(
             f"{k}: {'none of the sizes' if v is None else v['platoons']}"
-            + ("" if v is None or v["estimate_gib"] is None else f" ({v['estimate_gib']:.2f} GiB)")
-            + (" (the largest size tried)" if v and v["beyond_sizes"] else "")
+            + ("" if v is None else f" ({v['estimate_gib']:.2f} GiB)")
             for k, v in fits.items()
         )
         + ". Command: `python benchmarks/memory.py`."

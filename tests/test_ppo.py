@@ -340,6 +340,16 @@ def test_train_config_validation():
         TrainConfig(gamma=1.5)
     with pytest.raises(ValueError, match="TrainConfig.qp_method"):
         TrainConfig(qp_method="osqp")
+    # shared learned SI adds one row per platoon per step: more platoons than buffer rows
+    # would fail inside the trace; the config names the limit instead
+    many = {"num_envs": 16_384, "total_timesteps": 16_384 * 128}
+    with pytest.raises(ValueError, match=r"num_envs must be <= learned_si.buffer = 10000"):
+        TrainConfig(**many)
+    big_buffer = si.LearnedSIConfig(buffer=16_384)
+    assert TrainConfig(**many, learned_si=big_buffer).num_envs == 16_384
+    assert TrainConfig(**many, platoon=jp.PlatoonConfig(heterogeneous=True)).num_envs == 16_384
+    with pytest.raises(ValueError, match="TrainConfig.init_k_cbf"):
+        TrainConfig(init_k_cbf=20.0)  # the CBF gains live in (0, 1/dt]
 
 
 def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path, capsys, monkeypatch):

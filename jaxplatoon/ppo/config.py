@@ -87,6 +87,14 @@ class TrainConfig:
             f"in (0, 1/dt] = (0, {1 / self.platoon.dt:g}]",
         )
         need(self.init_k_feas > 0, "init_k_feas", "> 0")
+        shared_learned = self.estimator_kind == "learned" and not self.platoon.heterogeneous
+        need(
+            not shared_learned or self.num_envs <= self.learned_si.buffer,
+            "num_envs",
+            f"<= learned_si.buffer = {self.learned_si.buffer} with shared learned SI (each "
+            "step adds one transition per platoon to the models' replay buffers; raise "
+            "learned_si.buffer for more platoons)",
+        )
         need(self.qp_method in FILTER_METHODS, "qp_method", f"one of {FILTER_METHODS}")
         need(self.estimator in ("", *ESTIMATORS), "estimator", f"'' or one of {ESTIMATORS}")
         need(
