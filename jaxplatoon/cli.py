@@ -35,6 +35,7 @@ _OVERRIDES = {
     "estimator": "estimator",
     "updates_per_chunk": "updates_per_chunk",
     "nominal_alphas": "nominal_alphas",
+    "slack_weight": "slack_weight",
 }
 
 
@@ -94,6 +95,11 @@ def _add_config_options(t) -> None:
         metavar=("A1", "A2", "A3"),
         help="coefficients of the nominal HDV model a1 ds - a2 dv + a3 dv_prev used "
         "without SI (default 1 1 1; the authors' test script uses 3 3 3)",
+    )
+    t.add_argument(
+        "--slack-weight",
+        type=float,
+        help="penalty b_j on the follower slacks in the safety layer's QP (paper: 1)",
     )
     t.add_argument("--updates-per-chunk", type=int, help="updates between checkpoints")
 

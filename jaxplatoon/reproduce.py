@@ -460,6 +460,8 @@ def claims(metrics: dict) -> list[dict]:
         }
     )
     cases = metrics["cases"]
+    train_cfg = metrics["config"]["train"]
+    b, tau = train_cfg.get("slack_weight", 1.0), train_cfg["platoon"]["tau"]
 
     def collides(name, case):
         steps = cases[name][case]["collision_step"]
@@ -479,7 +481,10 @@ def claims(metrics: dict) -> list[dict]:
             c = cases[wrong[-1]][case]
             note = (
                 f"{wrong[-1]} in the first 8 s: mean u_rl {np.mean(c['u_rl_mean_8s']):.2f} "
-                f"m/s^2 (the actor brakes and leaves the lifting to the soft follower CBF), "
+                f"m/s^2 (the actor brakes and leaves the lifting to the soft follower CBF: "
+                f"with b_j = {b:g} and tau = {tau:g} s the QP corrects only b tau^2 / "
+                f"(1 + b tau^2) = {100 * b * tau**2 / (1 + b * tau**2):.1f} % of a follower "
+                "CBF's violation through u and leaves the rest in the slack), "
                 f"CAV top speed {np.mean(c['v_cav_max_8s']):.2f} m/s (the hard feasibility "
                 "bound caps it at v_(c-1) + tau |a_min| = 16.5 m/s; the surging HDV holds 19)"
             )

@@ -35,6 +35,7 @@ def safety_filter(
     *,
     method: str = "ipm",
     followers: bool = True,
+    slack_weight=1.0,
     **solver_options,
 ):
     """Project ``u_rl`` onto the CBF-QP's safe set: returns ``(u, SafetyInfo)``.
@@ -52,6 +53,10 @@ def safety_filter(
         ``finish_early`` (see :func:`jaxplatoon.qp.arrow.solve`); for "qpax", the keywords
         of :func:`jaxplatoon.qp.solve_qp`.
       followers: False keeps only the CAV's own constraints (no follower CBFs).
+      slack_weight: the penalty b_j on every follower slack (the paper's 1; may be traced).
+        Since Lg h_j = tau, the QP corrects only ``b tau^2 / (1 + b tau^2)`` of a violated
+        follower CBF through u (8.3 % at b = 1, tau = 0.3 s) and leaves the rest in the
+        slack; a larger b protects the followers more firmly.
 
     When the hard upper bounds (CAV CBF, feasibility, a_max) fall below ``a_min`` the QP is
     infeasible: the filter returns ``u = a_min`` (full braking, the best effort for h_c),
@@ -83,20 +88,23 @@ def safety_filter(
         followers,
     )
     safe_terms, infeasible = cbf.feasible_surrogate(terms)
+    nf = safe_terms.c_followers.shape[-1]
+    if isinstance(slack_weight, int | float) and not slack_weight > 0:
+        raise ValueError(f"slack_weight must be > 0, got {slack_weight}")
+    b = jnp.full((nf,), slack_weight, dtype)
     converged, iterations = jnp.bool_(True), jnp.int32(0)
     if method == "exact":
-        u_qp = cbf.solve_exact(safe_terms, u_rl)
+        u_qp = cbf.solve_exact(safe_terms, u_rl, b)
         w = jnp.concatenate([(u_qp - u_rl)[None], cbf.slacks(safe_terms, u_qp)])
     elif method == "ipm":
-        nf = safe_terms.c_followers.shape[-1]
         (du, y), status = arrow.solve(
-            cbf.arrow_form(safe_terms, u_rl), **_ipm_options(dtype, solver_options)
+            cbf.arrow_form(safe_terms, u_rl, b), **_ipm_options(dtype, solver_options)
         )
         u_qp = u_rl + du
         w = jnp.concatenate([du[None], y[1 : 1 + nf]])
         converged, iterations = status.converged, status.iterations
     else:
-        Q, q, G, h = cbf.qp_matrices(safe_terms, u_rl)
+        Q, q, G, h = cbf.qp_matrices(safe_terms, u_rl, b)
         w, status = solve_qp(Q, q, G, h, method=method, return_info=True, **solver_options)
         u_qp = u_rl + w[0]
         if status is not None:
@@ -179,22 +187,30 @@ def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None):
     return u_exec, info
 
 
-def make_safe_action(method: str | None):
-    """``safe_action`` with its method bound, or :func:`no_safety_layer` for None: chosen once,
-    so callers never test for the missing layer again."""
+def make_safe_action(method: str | None, slack_weight: float = 1.0):
+    """``safe_action`` with its method (and follower slack weight) bound, or
+    :func:`no_safety_layer` for None: chosen once, so callers never test for the missing
+    layer again."""
     if method is None:
         return no_safety_layer
     if method not in FILTER_METHODS:
         raise ValueError(f"method must be one of {FILTER_METHODS} or None, got {method!r}")
 
     def action(theta_cbf, u, state, f_hat, params):
-        return safe_action(theta_cbf, u, state, f_hat, params, method)
+        return safe_action(theta_cbf, u, state, f_hat, params, method, slack_weight=slack_weight)
 
     return action
 
 
 def safe_policy(
-    base, theta_cbf=None, *, estimator=None, si_state=None, method="ipm", followers=True
+    base,
+    theta_cbf=None,
+    *,
+    estimator=None,
+    si_state=None,
+    method="ipm",
+    followers=True,
+    slack_weight=1.0,
 ):
     """Wrap a controller so its action passes through the safety layer.
 
@@ -203,6 +219,7 @@ def safe_policy(
       theta_cbf: :class:`~jaxplatoon.cbf.CBFParams` (default: the paper's initial gains).
       estimator: a :class:`jaxplatoon.si.Estimator` (default: the oracle, the true HDV
         accelerations) and ``si_state``, its state for this platoon.
+      method, followers, slack_weight: as :func:`safety_filter`.
 
     Returns a policy whose extras hold ``u_rl``, ``u_safe``, ``infeasible``, ``h_cav``.
     """
@@ -226,7 +243,16 @@ def safe_policy(
         if theta is None:
             theta = init_theta(params.n - 1 - params.cav, params.dt)
         f_hat = predict(si_state, state, params)
-        u, info = safe_action(theta, u_rl, state, f_hat, params, method, followers=followers)
+        u, info = safe_action(
+            theta,
+            u_rl,
+            state,
+            f_hat,
+            params,
+            method,
+            followers=followers,
+            slack_weight=slack_weight,
+        )
         return u, dict(
             extras, u_rl=u_rl, u_safe=info.u_safe, infeasible=info.infeasible, h_cav=info.h_cav
         )

@@ -279,3 +279,33 @@ def test_qpax_default_backend_gradients_are_finite_and_match_the_exact_ones():
     # an interior-point solution is smooth across a kink: a few lanes near one differ
     # (measured: max 0.13, p99 0.025, 1.6 % of lanes beyond 1e-2)
     assert np.median(err) <= 1e-3 and np.quantile(err, 0.99) <= 5e-2 and err.max() <= 0.2
+
+
+@pytest.mark.parametrize("method", ["exact", "ipm", "qpax"])
+def test_the_follower_slack_weight_sets_how_much_of_a_violation_u_corrects(method):
+    """A follower CBF violated by V at u_rl (a braking CAV, a fast follower): the QP moves u
+    by b tau V / (1 + b tau^2), so only b tau^2 / (1 + b tau^2) of the violation is
+    corrected through u (8.3 % at the paper's b = 1) and the slack keeps V / (1 + b tau^2).
+    The weight is traced: one compiled filter, vmapped over b."""
+    st = jp.equilibrium(PARAMS)
+    st = st.replace(v=st.v.at[3].set(st.v[3] + 2.0))  # HDV 3 closes in on the CAV
+    k = cbf.gains(cbf.init_cbf_params(NF), PARAMS.dt)
+    f_hat, u_rl, tau = jnp.zeros(5), -3.0, float(PARAMS.tau)
+    t = cbf.cbf_terms(st.s, st.v, f_hat, k, PARAMS.cav, PARAMS.tau, PARAMS.a_min, PARAMS.a_max)
+    violation = -(float(t.c_followers[0]) + tau * u_rl)
+    assert violation > 3.0 and float(t.c_followers[1]) + tau * u_rl > 0  # follower 3 only
+    b = jnp.array([1.0, 3.0, 10.0])
+    u, info = jax.jit(
+        jax.vmap(
+            lambda w: safety.safety_filter(
+                u_rl, st, f_hat, k, PARAMS, method=method, slack_weight=w
+            )
+        )
+    )(b)
+    want = b * tau * violation / (1 + b * tau**2)
+    assert float(jnp.max(u)) < min(float(PARAMS.a_max), float(t.ub_feas))  # no bound binds
+    np.testing.assert_allclose(u - u_rl, want, rtol=2e-5, atol=2e-5)
+    np.testing.assert_allclose(info.slack[:, 0], violation / (1 + b * tau**2), rtol=2e-5, atol=2e-5)
+    np.testing.assert_allclose(float(want[0]) * tau / violation, 0.09 / 1.09, rtol=1e-6)
+    with pytest.raises(ValueError, match="slack_weight must be > 0"):
+        safety.safety_filter(u_rl, st, f_hat, k, PARAMS, method=method, slack_weight=0.0)

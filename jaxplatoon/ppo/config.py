@@ -38,6 +38,8 @@ class TrainConfig:
     # files written before these fields existed read as the defaults
     init_k_cbf: float = field(default=1.0, metadata={"optional": True})
     init_k_feas: float = field(default=10.0, metadata={"optional": True})
+    # the penalty b_j on the follower slacks of the safety layer's QP (paper: 1)
+    slack_weight: float = field(default=1.0, metadata={"optional": True})
     qp_method: str = "ipm"
     estimator: str = ""  # "" = the controller's default (nominal / learned)
     learned_si: LearnedSIConfig = field(default_factory=LearnedSIConfig)
@@ -87,6 +89,7 @@ class TrainConfig:
             f"in (0, 1/dt] = (0, {1 / self.platoon.dt:g}]",
         )
         need(self.init_k_feas > 0, "init_k_feas", "> 0")
+        need(self.slack_weight > 0, "slack_weight", "> 0")
         shared_learned = self.estimator_kind == "learned" and not self.platoon.heterogeneous
         need(
             not shared_learned or self.num_envs <= self.learned_si.buffer,

@@ -145,7 +145,12 @@ def components(config: TrainConfig) -> Components:
         learned_cfg=config.learned_si,
         nominal_alphas=config.nominal_alphas,
     )
-    return Components(config, safety.make_safe_action(method), estimator, make_optimizer(config))
+    return Components(
+        config,
+        safety.make_safe_action(method, config.slack_weight),
+        estimator,
+        make_optimizer(config),
+    )
 
 
 def _platoon_axis(c: Components):
