@@ -189,6 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="results", help="output folder (default: results)")
     r.add_argument("--smoke", action="store_true", help="a tiny budget that runs every stage")
     r.add_argument("--seeds", type=int, help="seeds per controller (default 5; smoke 2)")
+    r.add_argument(
+        "--slack-weight",
+        type=float,
+        help="penalty b_j on the follower slacks of the safety layer (paper: 1); the S2 "
+        "case studies hold here with 10",
+    )
     return p
 
 
@@ -202,6 +208,11 @@ def _reproduce(args) -> int:
         if args.seeds < 1:
             return _error(f"--seeds must be >= 1, got {args.seeds}")
         rc = dataclasses.replace(rc, seeds=args.seeds)
+    if args.slack_weight is not None:
+        try:
+            rc = dataclasses.replace(rc, train=rc.train.replace(slack_weight=args.slack_weight))
+        except ValueError as err:
+            return _error(str(err))
     reproduce(args.out, rc, report=lambda msg: print(msg, flush=True))
     return 0
 
