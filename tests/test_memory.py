@@ -1,6 +1,7 @@
 """Memory known before a run: XLA's estimate of the training chunk holds the runner state
-exactly, grows with the platoons, and a run that cannot fit fails before it allocates or
-writes anything, with the estimate (API and CLI; sweeps run the same check)."""
+exactly, and a run that cannot fit fails before it allocates or writes anything, with the
+estimate (API and CLI; sweeps run the same check). How the estimate grows with the
+platoons is measured in ``benchmarks/memory.py``."""
 
 import jax
 import numpy as np
@@ -33,23 +34,15 @@ def _estimate(cfg):
     return memory.program_bytes(chunk.lower(abstract, 2).compile()), state
 
 
-def test_the_estimate_holds_the_runner_state_and_grows_with_the_platoons():
-    small, state_small = _estimate(CFG)
-    big, state_big = _estimate(CFG.replace(num_envs=64, total_timesteps=64 * 16 * 2))
-    # the arguments are the runner state and the int32 update count, byte for byte
-    assert small["arguments"] == state_small + 4 and big["arguments"] == state_big + 4
-    assert small["outputs"] >= state_small  # the next runner state and the metric rows
-    assert (
-        small["peak"]
-        == sum(small[k] for k in ("arguments", "outputs", "temporaries", "code")) - small["aliased"]
-    )
-    # the trajectory and the per-platoon state grow with the platoons; the networks do not
-    assert big["temporaries"] > 4 * small["temporaries"] and big["peak"] > 2 * small["peak"]
-
-
 def test_a_run_that_cannot_fit_fails_before_it_starts_with_the_estimate(
     tmp_path, monkeypatch, capsys
 ):
+    est, state = _estimate(CFG)
+    # the arguments are the runner state and the int32 update count, byte for byte; the
+    # outputs hold the next state (and the metric rows); the peak is their sum
+    assert est["arguments"] == state + 4 and est["outputs"] >= state
+    parts = est["arguments"] + est["outputs"] + est["temporaries"] + est["code"]
+    assert est["peak"] == parts - est["aliased"] and est["temporaries"] > 0
     monkeypatch.setattr(memory, "available_bytes", lambda device=None: 2**10)  # 1 KiB left
     with pytest.raises(ValueError, match=r"training ppo on 8 platoons needs an estimated .* GiB"):
         train_run(CFG, tmp_path / "run", report=lambda s: None)

@@ -372,6 +372,8 @@ def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path, capsys, monkeyp
         ["evaluate", "--run-dir", str(tmp_path / "none")],
         ["frobnicate"],
         ["--watchdog", "0", "evaluate"],
+        ["reproduce", "--slack-weight", "0"],
+        ["sweep", "--grid", "lr=x"],
     ):
         code = status(args)
         err = capsys.readouterr().err
