@@ -151,7 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME=V1,V2,...",
         help="values of one hyperparameter (repeat for more); NAME is one of "
-        "lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_cbf, init_k_feas, tau",
+        "lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_cbf, init_k_feas, tau, "
+        "slack_weight",
     )
     w.add_argument("--seeds", type=int, default=1, help="seeds per grid point (default 1)")
     w.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")

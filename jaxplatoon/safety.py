@@ -166,10 +166,10 @@ def safe_action(theta_cbf: cbf.CBFParams, u, state, f_hat, params, method: str =
     return safety_filter(u, state, f_hat, k, params, method=method, **options)
 
 
-def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None):
+def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None, slack_weight=None):
     """The identity filter (PPO without a safety layer): ``u`` saturated to the actuator box,
     with the same :class:`SafetyInfo` fields (nothing infeasible, no slack)."""
-    del theta_cbf, f_hat, method
+    del theta_cbf, f_hat, method, slack_weight
     u = jnp.asarray(u, jnp.result_type(state.s.dtype, jnp.float32)).reshape(())
     u_exec = jnp.clip(u, params.a_min, params.a_max)
     nf = params.n - 1 - params.cav
@@ -188,15 +188,17 @@ def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None):
 
 
 def make_safe_action(method: str | None, slack_weight: float = 1.0):
-    """``safe_action`` with its method (and follower slack weight) bound, or
-    :func:`no_safety_layer` for None: chosen once, so callers never test for the missing
-    layer again."""
+    """``safe_action`` with its method (and, as a default the caller may override, the
+    follower slack weight) bound, or :func:`no_safety_layer` for None: chosen once, so
+    callers never test for the missing layer again."""
     if method is None:
         return no_safety_layer
     if method not in FILTER_METHODS:
         raise ValueError(f"method must be one of {FILTER_METHODS} or None, got {method!r}")
 
-    def action(theta_cbf, u, state, f_hat, params):
+    bound = slack_weight
+
+    def action(theta_cbf, u, state, f_hat, params, slack_weight=bound):
         return safe_action(theta_cbf, u, state, f_hat, params, method, slack_weight=slack_weight)
 
     return action

@@ -33,6 +33,7 @@ GRID = (
     ("init_log_std", (-0.5,)),
     ("init_k_cbf", (2.0,)),
     ("init_k_feas", (5.0,)),
+    ("slack_weight", (3.0,)),
 )
 QUIET = {"report": lambda s: None}
 
@@ -64,6 +65,7 @@ def test_a_sweep_resumed_through_the_cli_trains_each_member_as_its_own_config(
     last = members[-1]
     own = member_config(BASE, {k: v for k, v in last.items() if k not in ("member", "seed")})
     assert own.platoon.tau == 0.5 and own.init_k_cbf == 2.0 and own.lr == 1e-3
+    assert own.slack_weight == 3.0
     alone, m_alone = jax.jit(make_train(own))(jax.random.key(last["seed"]))
     for k in ("mean_step_reward", "min_h_cav", "k_cav", "entropy"):
         np.testing.assert_allclose(

@@ -48,7 +48,9 @@ from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.memory import abstract_on, preflight
 from jaxplatoon.ppo.train import Hyper, hyper, make_chunk, make_trainer
 
-SWEEPABLE = Hyper._fields  # lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_*, tau
+SWEEPABLE = (
+    Hyper._fields
+)  # lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_*, tau, slack_weight
 
 
 def member_config(base: TrainConfig, values: dict) -> TrainConfig:

@@ -75,9 +75,10 @@ class Hyper(NamedTuple):
     :func:`hyper` gives a config's own values (Python floats, folded into the program as
     before); :mod:`jaxplatoon.ppo.sweep` passes arrays with a leading member axis under
     ``vmap``, so one compiled program trains every member. ``lr``, ``ent_coef``,
-    ``clip_eps`` and ``vf_coef`` act in each update; ``init_log_std`` and the initial CBF
-    gains ``init_k_cbf`` (CAV and followers) and ``init_k_feas`` at initialisation; ``tau``,
-    the CBFs' time headway, is written into the runner's ``EnvParams`` at initialisation.
+    ``clip_eps`` and ``vf_coef`` act in each update, and so does ``slack_weight``, the
+    safety layer's follower slack penalty b_j; ``init_log_std`` and the initial CBF gains
+    ``init_k_cbf`` (CAV and followers) and ``init_k_feas`` at initialisation; ``tau``, the
+    CBFs' time headway, is written into the runner's ``EnvParams`` at initialisation.
     """
 
     lr: object
@@ -88,6 +89,7 @@ class Hyper(NamedTuple):
     init_k_cbf: object
     init_k_feas: object
     tau: object
+    slack_weight: object
 
 
 def hyper(config: TrainConfig) -> Hyper:
@@ -101,6 +103,7 @@ def hyper(config: TrainConfig) -> Hyper:
         init_k_cbf=config.init_k_cbf,
         init_k_feas=config.init_k_feas,
         tau=config.platoon.tau,
+        slack_weight=config.slack_weight,
     )
 
 
@@ -375,6 +378,7 @@ def update(c: Components, runner: RunnerState, h: Hyper | None = None):
     """One PPO update: a rollout of ``num_steps``, GAE, then :func:`sgd_epochs`; returns
     ``(runner, metrics)``. ``h`` defaults to the config's :func:`hyper`."""
     h = hyper(c.config) if h is None else h
+    c = c._replace(safe_action=partial(c.safe_action, slack_weight=h.slack_weight))
     T, B = c.config.num_steps, c.config.num_envs
     key, k_roll, k_perm = jax.random.split(runner.key, 3)
     env_params = runner.env_params
