@@ -22,7 +22,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
-	@for b in qp_throughput train_throughput; do \
+	@for b in qp_throughput train_throughput memory; do \
 	  if [ -f benchmarks/$$b.py ]; then $(PY) benchmarks/$$b.py || exit 1; fi; done
 	$(PY) benchmarks/report.py
 

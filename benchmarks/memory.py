@@ -140,7 +140,8 @@ def main():
             + ("" if v is None else f" ({v['estimate_gib']:.2f} GiB)")
             for k, v in fits.items()
         )
-        + ". Command: `python benchmarks/memory.py`."
+        + " (the estimate alone: the process itself adds about 1.1 GiB, the difference between "
+        "the measured and the estimated peaks). Command: `python benchmarks/memory.py`."
     )
     cols = ["layout", "platoons", "estimate_gib", "state_gib", "temporaries_gib"]
     save(

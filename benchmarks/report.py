@@ -35,7 +35,14 @@ from jaxplatoon.io import atomic_write_text, format_cell, markdown_table
 from jaxplatoon.ppo import PRESETS
 from jaxplatoon.ppo import train as T
 
-TABLES = ("env_throughput", "qp_throughput", "train_throughput", "update_profile", "si_mse")
+TABLES = (
+    "env_throughput",
+    "qp_throughput",
+    "train_throughput",
+    "update_profile",
+    "memory",
+    "si_mse",
+)
 
 
 def matmul_peak(n: int = 1024, repeats: int = 10) -> float:
