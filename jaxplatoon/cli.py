@@ -119,6 +119,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="do not keep compiled programs in the CLI's cache folder between runs "
         "(JAX_COMPILATION_CACHE_DIR, where set, still applies)",
     )
+    p.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="join a run of several processes (hosts) through jax.distributed.initialize: "
+        "process 0's address; give --num-processes and --process-id too, and the same "
+        "command with --shard and a shared --run-dir on every process",
+    )
+    p.add_argument("--num-processes", type=int, help="processes in all (with --coordinator)")
+    p.add_argument("--process-id", type=int, help="this process, 0.. (with --coordinator)")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     t = sub.add_parser(
         "train",
@@ -486,12 +495,30 @@ def _use_compile_cache() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _distributed(coordinator: str, num_processes: int, process_id: int) -> None:
+    """``jax.distributed.initialize``; CPU devices talk through gloo."""
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(
+        coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+    )
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if not args.no_compile_cache:
         _use_compile_cache()
     if args.watchdog is not None and not args.watchdog > 0:
         return _error(f"--watchdog must be > 0 seconds, got {args.watchdog}")
+    if args.coordinator is not None:
+        if args.num_processes is None or args.process_id is None:
+            return _error("--coordinator needs --num-processes and --process-id")
+        if not 0 <= args.process_id < args.num_processes:
+            return _error(
+                f"--process-id must be in [0, {args.num_processes}), got {args.process_id}"
+            )
+        _distributed(args.coordinator, args.num_processes, args.process_id)
     watchdog = _Watchdog(args.watchdog) if args.watchdog is not None else contextlib.nullcontext()
     with watchdog:
         if args.command == "train":

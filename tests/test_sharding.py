@@ -79,3 +79,72 @@ def test_two_devices_equal_one_device():
         [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=500
     )
     assert r.returncode == 0 and "SHARDED OK" in r.stdout, r.stderr[-3000:]
+
+
+MULTI = textwrap.dedent(
+    """
+    import sys
+    from jaxplatoon.cli import _distributed
+    _distributed(sys.argv[1], 2, int(sys.argv[2]))
+    import jax
+    assert jax.process_count() == 2 and len(jax.devices()) == 2, jax.devices()
+    from jaxplatoon.ppo import TrainConfig
+    from jaxplatoon.ppo.run import train_run
+    from jaxplatoon.ppo.sharding import platoon_mesh
+    cfg = TrainConfig(controller="ppo", num_envs=4, num_steps=32, total_timesteps=256,
+                      update_epochs=1, num_minibatches=2, updates_per_chunk=1)
+    train_run(cfg, sys.argv[3], mesh=platoon_mesh(), report=lambda s: None,
+              evaluate_at_end=False)
+    print("PROCESS OK", jax.process_index())
+    """
+)
+
+
+def test_two_processes_train_one_run_equal_to_one_process(tmp_path):
+    """Two processes joined by ``jax.distributed.initialize`` (one CPU device each, gloo):
+    one mesh over both, one run directory; process 0 writes the metrics, both write their
+    checkpoint shards. The rows and the restored checkpoint equal a one-process run."""
+    import json
+    import socket
+
+    import jax
+    import numpy as np
+
+    from jaxplatoon.ppo import TrainConfig
+    from jaxplatoon.ppo.checkpoint import load_run
+    from jaxplatoon.ppo.run import train_run
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        address = f"localhost:{s.getsockname()[1]}"
+    run = tmp_path / "two"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", MULTI, address, str(i), str(run)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=400) for p in procs]
+    for i, (p, (out, err)) in enumerate(zip(procs, outs, strict=True)):
+        assert p.returncode == 0 and f"PROCESS OK {i}" in out, err[-3000:]
+    cfg = TrainConfig(
+        controller="ppo",
+        num_envs=4,
+        num_steps=32,
+        total_timesteps=256,
+        update_epochs=1,
+        num_minibatches=2,
+        updates_per_chunk=1,
+    )
+    one, rows = train_run(cfg, tmp_path / "one", report=lambda s: None, evaluate_at_end=False)
+    two = [json.loads(line) for line in (run / "metrics.jsonl").open()]
+    assert len(two) == len(rows) == 2
+    for a, b in zip(rows, two, strict=True):
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    _, restored = load_run(run)
+    for x, y in zip(jax.tree.leaves(restored.agent), jax.tree.leaves(one.agent), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)

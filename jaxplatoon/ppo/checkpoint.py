@@ -59,11 +59,16 @@ class Checkpoints:
         self._mgr.wait_until_finished()
 
     def restore(self, step: int, like):
-        """The runner saved at ``step``; ``like`` gives its structure, shapes and dtypes:
-        a runner, or an abstract one from ``jax.eval_shape`` (nothing is computed)."""
+        """The runner saved at ``step``, whole on this process's first device (whatever
+        devices or processes wrote it); ``like`` gives its structure, shapes and dtypes: a
+        runner, or an abstract one from ``jax.eval_shape`` (nothing is computed)."""
+        here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+        def target(x):  # onto this process's first device, whoever wrote the shards
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=here)
+
         abstract = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if hasattr(x, "shape") else x,
-            jax.eval_shape(_key_data, like),
+            lambda x: target(x) if hasattr(x, "shape") else x, jax.eval_shape(_key_data, like)
         )
         return _key_wrap(self._mgr.restore(step, args=self._ocp.args.StandardRestore(abstract)))
 
@@ -87,7 +92,7 @@ class Checkpoints:
         """Move checkpoints newer than ``newer_than`` (the damaged ones a resume skipped) to
         ``damaged_checkpoints/`` beside this folder, so the steps can be written again."""
         aside = self.root.parent / "damaged_checkpoints"
-        for step in self.steps():
+        for step in self.steps() if jax.process_index() == 0 else ():  # one process moves
             if step > newer_than:
                 aside.mkdir(exist_ok=True)
                 dest = aside / f"{step:06d}.{time.strftime('%Y%m%dT%H%M%S')}"

@@ -99,8 +99,8 @@ def preflight(run_chunk, abstract, size: int, what: str, report=print, mesh=None
     :func:`check_fits` it, before any of the state is allocated; reports the estimate.
     The compiled program is the one the first call then uses."""
     copies = 1
-    if mesh is not None and mesh.devices.flat[0].platform == "cpu":
-        copies = mesh.devices.size
+    if mesh is not None and mesh.devices.flat[0].platform == "cpu":  # one host's devices
+        copies = sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
     need = check_fits(run_chunk.lower(abstract, size).compile(), what, copies=copies)
     have = need["available"]
     report(

@@ -30,6 +30,7 @@ from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.checkpoint import Checkpoints, read_config, saved_steps, write_config
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.memory import abstract_on, preflight
+from jaxplatoon.ppo.sharding import fetch
 from jaxplatoon.ppo.train import make_chunk, make_trainer, trained_policy
 
 
@@ -60,7 +61,9 @@ def train_run(
         resumable directory.
       mesh: a :func:`jaxplatoon.ppo.sharding.platoon_mesh` to split the platoons over its
         devices (None: one device). The same program runs either way, and the checkpoints
-        restore on any number of devices.
+        restore on any number of devices. After ``jax.distributed.initialize`` the mesh may
+        span several processes (hosts): each calls ``train_run`` alike on a shared run
+        directory; process 0 writes the files, and every process its checkpoint shards.
     """
     run_dir = Path(run_dir)
     fresh = not (run_dir / "config.json").exists()
@@ -83,8 +86,9 @@ def train_run(
             placed = abstract_on(abstract, runner_shardings(config, mesh, abstract))
         what = f"training {config.controller} on {config.num_envs} platoons"
         preflight(run_chunk, placed, config.updates_per_chunk, what, report, mesh)
+    main = jax.process_index() == 0  # with several processes, one writes the files
     run_dir.mkdir(parents=True, exist_ok=True)
-    if fresh:
+    if fresh and main:
         write_config(run_dir, config, seed)
     ckpts = Checkpoints(run_dir / "checkpoints")
     metrics_path = run_dir / "metrics.jsonl"
@@ -110,15 +114,16 @@ def train_run(
         n = min(config.updates_per_chunk, total - done_updates)
         t0 = time.perf_counter()
         runner, m = run_chunk(runner, n)
-        m = jax.device_get(m)  # rows n onwards of a short last chunk are unused
+        m = fetch(m)  # rows n onwards of a short last chunk are unused
         dt = time.perf_counter() - t0
         new_rows = [_to_py({k: v[i] for k, v in m.items()}) for i in range(n)]
         for r in new_rows:
             r["update"] = int(r["update"])
         rows += new_rows
         done_updates += n
-        atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
-        ckpts.save(done_updates, runner)
+        if main:
+            atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+        ckpts.save(done_updates, runner)  # every process writes its own shards
         if progress is not None:
             with_eps = [r for r in new_rows if r["episodes"] > 0]
             progress(
@@ -138,7 +143,9 @@ def train_run(
                 },
             )
     if evaluate_at_end:
-        finish_run(config, runner, rows, run_dir, report=report)
+        host = fetch(runner)  # every process takes part where the runner spans several
+        if main:
+            finish_run(config, host, rows, run_dir, report=report)
     return runner, rows
 
 

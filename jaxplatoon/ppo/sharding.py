@@ -18,9 +18,10 @@ Example, 2 CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``):
 A sweep (:mod:`jaxplatoon.ppo.sweep`) splits its members instead: :func:`member_mesh`
 and :func:`shard_members` put the leading member axis of every runner leaf on the devices.
 
-One host only for now. After ``jax.distributed.initialize()`` the mesh would span every
-host's devices, but :func:`shard_runner` places host-local arrays with
-``jax.device_put``, and a multi-host mesh needs ``jax.make_array_from_process_local_data``.
+Several processes: after ``jax.distributed.initialize`` (``python -m jaxplatoon
+--coordinator ...``) the mesh spans every process's devices. Each process computes the same
+runner from the seed and :func:`place` gives its own devices their shards; :func:`fetch`
+gathers a result on every process.
 """
 
 from __future__ import annotations
@@ -71,9 +72,45 @@ def runner_shardings(config: TrainConfig, mesh: Mesh, runner: RunnerState) -> Ru
     )
 
 
+def place(tree, shardings):
+    """Global arrays of ``tree``'s values with ``shardings`` (a tree of them, or one for
+    every leaf). Every process holds the whole value (the same seed gives the same runner on
+    every host), and each gives the shards its own devices hold
+    (``jax.make_array_from_callback``): one path for one device, several, and several
+    hosts. PRNG keys travel as their key data."""
+    if not isinstance(shardings, type(tree)):
+        shardings = jax.tree.map(lambda _: shardings, tree)
+
+    def one(x, sharding):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            impl = jax.random.key_impl(x)
+            return jax.random.wrap_key_data(one(jax.random.key_data(x), sharding), impl=impl)
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+    return jax.tree.map(one, tree, shardings)
+
+
+def fetch(tree):
+    """``tree`` as host NumPy values on every process: ``jax.device_get`` where this process
+    holds every shard, else gathered from all processes."""
+    leaves = jax.tree.leaves(tree)
+    if all(getattr(x, "is_fully_addressable", True) for x in leaves):
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    def one(x):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            impl = jax.random.key_impl(x)
+            return jax.random.wrap_key_data(one(jax.random.key_data(x)), impl=impl)
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+    return jax.tree.map(one, tree)
+
+
 def shard_runner(runner: RunnerState, config: TrainConfig, mesh: Mesh) -> RunnerState:
     """``runner`` placed on the mesh by :func:`runner_shardings`."""
-    return jax.device_put(runner, runner_shardings(config, mesh, runner))
+    return place(runner, runner_shardings(config, mesh, runner))
 
 
 def member_mesh(devices=None) -> Mesh:
@@ -88,4 +125,4 @@ def shard_members(tree, mesh: Mesh):
     sizes = {x.shape[0] for x in jax.tree.leaves(tree)}
     if len(sizes) != 1 or next(iter(sizes)) % n_dev:
         raise ValueError(f"{sorted(sizes)} sweep members do not split evenly over {n_dev} devices")
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(axis)))
+    return place(tree, NamedSharding(mesh, PartitionSpec(axis)))

@@ -279,6 +279,11 @@ def sweep_run(
       mesh: a :func:`jaxplatoon.ppo.sharding.member_mesh` to split the members over its
         devices; the number of members must split evenly.
     """
+    if jax.process_count() > 1:
+        raise ValueError(
+            "sweeps run in one process (split the members over its devices with a mesh); "
+            "use train for several processes"
+        )
     run_dir = Path(run_dir)
     spec_path = run_dir / "sweep.json"
     fresh = not spec_path.exists()
