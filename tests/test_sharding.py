@@ -58,15 +58,16 @@ SCRIPT = textwrap.dedent(
     from jaxplatoon.ppo.checkpoint import load_run
     _, restored = load_run(d)
     assert int(restored.update) == 2
-    # a sweep's members split over the devices: the same rows as on one device
+    # a sweep's members split over the devices: member 0 (the config's own lr) gives the
+    # rows of the config trained alone on one device
     from jaxplatoon.ppo.sharding import member_mesh
     from jaxplatoon.ppo.sweep import Sweep, sweep_run
-    sweep = Sweep(cfg.replace(controller="ppo", estimator=""), (("lr", (3e-4, 1e-3)),))
-    _, rows1, _ = sweep_run(sweep, tempfile.mkdtemp(), **quiet)
+    sweep = Sweep(cfg, (("lr", (cfg.lr, 1e-3)),))
     r2, rows2, _ = sweep_run(sweep, tempfile.mkdtemp(), mesh=member_mesh(), **quiet)
-    for a, b in zip(rows1, rows2, strict=True):
+    for a, b in zip(rows, rows2, strict=True):
         for k in a:
-            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
+            np.testing.assert_allclose(a[k], np.asarray(b[k])[..., 0] if k != "update" else b[k],
+                                       rtol=1e-4, atol=1e-5, err_msg=k)
     assert len(r2.agent["log_std"].sharding.device_set) == 2
     print("SHARDED OK")
     """
