@@ -69,6 +69,13 @@ SCRIPT = textwrap.dedent(
             np.testing.assert_allclose(a[k], np.asarray(b[k])[..., 0] if k != "update" else b[k],
                                        rtol=1e-4, atol=1e-5, err_msg=k)
     assert len(r2.agent["log_std"].sharding.device_set) == 2
+    try:
+        sweep_run(Sweep(cfg, (("lr", (1e-4, 2e-4, 3e-4)),)), tempfile.mkdtemp(),
+                  mesh=member_mesh(), **quiet)
+    except ValueError as e:
+        assert "3 sweep members do not split evenly over 2 devices" in str(e), e
+    else:
+        raise AssertionError("3 members on 2 devices were accepted")
     print("SHARDED OK")
     """
 )

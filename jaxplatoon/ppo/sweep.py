@@ -304,6 +304,11 @@ def sweep_run(
         if mesh is not None:
             from jax.sharding import NamedSharding, PartitionSpec
 
+            if len(members) % mesh.devices.size:
+                raise ValueError(
+                    f"{len(members)} sweep members do not split evenly over "
+                    f"{mesh.devices.size} devices"
+                )
             placed = abstract_on(abstract, NamedSharding(mesh, PartitionSpec(*mesh.axis_names)))
         what = f"a sweep of {len(members)} members on {config.num_envs} platoons each"
         preflight(run_chunk, placed, config.updates_per_chunk, what, report, mesh)
