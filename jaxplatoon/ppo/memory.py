@@ -84,16 +84,6 @@ def check_fits(
     return need
 
 
-def abstract_on(tree, shardings):
-    """``tree``'s leaves as ``jax.ShapeDtypeStruct`` with the given shardings (a tree of
-    them, or one for every leaf): what a program is lowered with before the data exist."""
-    if not isinstance(shardings, type(tree)):
-        shardings = jax.tree.map(lambda _: shardings, tree)
-    return jax.tree.map(
-        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), tree, shardings
-    )
-
-
 def preflight(run_chunk, abstract, size: int, what: str, report=print, mesh=None) -> dict:
     """Compile ``run_chunk`` for ``abstract`` (the runner, sharded as it will be) and
     :func:`check_fits` it, before any of the state is allocated; reports the estimate.

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -29,13 +30,29 @@ import numpy as np
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.checkpoint import Checkpoints, read_config, saved_steps, write_config
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.memory import abstract_on, preflight
-from jaxplatoon.ppo.sharding import fetch
+from jaxplatoon.ppo.memory import preflight
+from jaxplatoon.ppo.sharding import abstract_on, fetch
 from jaxplatoon.ppo.train import make_chunk, make_trainer, trained_policy
 
 
 def _to_py(tree) -> dict:
     return {k: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for k, v in tree.items()}
+
+
+def restore_or_init(ckpts: Checkpoints, abstract, init, metrics_path: Path, total: int, report):
+    """``(updates done, runner, metric rows)`` to go on from: the newest checkpoint that
+    restores (damaged newer ones set aside) with the rows of ``metrics_path`` up to it, or
+    ``init()`` with none. ``abstract`` is the runner's structure (``jax.eval_shape``)."""
+    done, restored = ckpts.restore_newest(abstract, report)
+    ckpts.set_aside(done, report)
+    if restored is None:
+        return 0, jax.jit(init)(), []
+    rows = []
+    if metrics_path.exists():
+        rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
+        rows = [r for r in rows if r["update"] <= done]
+    report(f"resumed {metrics_path.parent} at update {done}/{total}")
+    return done, restored, rows
 
 
 def train_run(
@@ -92,15 +109,9 @@ def train_run(
         write_config(run_dir, config, seed)
     ckpts = Checkpoints(run_dir / "checkpoints")
     metrics_path = run_dir / "metrics.jsonl"
-    rows: list[dict] = []
-    done_updates, restored = ckpts.restore_newest(abstract, report)
-    ckpts.set_aside(done_updates, report)
-    runner = jax.jit(init)(key) if restored is None else restored
-    if restored is not None:
-        if metrics_path.exists():
-            rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
-            rows = [r for r in rows if r["update"] <= done_updates]
-        report(f"resumed {run_dir} at update {done_updates}/{config.num_updates}")
+    done_updates, runner, rows = restore_or_init(
+        ckpts, abstract, partial(init, key), metrics_path, config.num_updates, report
+    )
     if mesh is not None:
         from jaxplatoon.ppo.sharding import shard_runner
 

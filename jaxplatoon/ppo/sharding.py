@@ -72,14 +72,29 @@ def runner_shardings(config: TrainConfig, mesh: Mesh, runner: RunnerState) -> Ru
     )
 
 
+def _per_leaf(tree, shardings):
+    """``shardings`` as a tree matching ``tree``: given so, or one sharding for every leaf."""
+    if isinstance(shardings, type(tree)):
+        return shardings
+    return jax.tree.map(lambda _: shardings, tree)
+
+
+def abstract_on(tree, shardings):
+    """``tree``'s leaves as ``jax.ShapeDtypeStruct`` with the given shardings (a tree of
+    them, or one for every leaf): what a program is lowered with before the data exist."""
+    return jax.tree.map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+        tree,
+        _per_leaf(tree, shardings),
+    )
+
+
 def place(tree, shardings):
     """Global arrays of ``tree``'s values with ``shardings`` (a tree of them, or one for
     every leaf). Every process holds the whole value (the same seed gives the same runner on
     every host), and each gives the shards its own devices hold
     (``jax.make_array_from_callback``): one path for one device, several, and several
     hosts. PRNG keys travel as their key data."""
-    if not isinstance(shardings, type(tree)):
-        shardings = jax.tree.map(lambda _: shardings, tree)
 
     def one(x, sharding):
         if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
@@ -88,7 +103,7 @@ def place(tree, shardings):
         host = np.asarray(x)
         return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
 
-    return jax.tree.map(one, tree, shardings)
+    return jax.tree.map(one, tree, _per_leaf(tree, shardings))
 
 
 def fetch(tree):

@@ -45,7 +45,9 @@ from jaxplatoon.config import config_from_dict, config_to_dict
 from jaxplatoon.io import atomic_write_text, markdown_table
 from jaxplatoon.ppo.checkpoint import Checkpoints, saved_steps, write_config
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.memory import abstract_on, preflight
+from jaxplatoon.ppo.memory import preflight
+from jaxplatoon.ppo.run import restore_or_init
+from jaxplatoon.ppo.sharding import abstract_on
 from jaxplatoon.ppo.train import Hyper, hyper, make_chunk, make_trainer
 
 SWEEPABLE = (
@@ -318,15 +320,9 @@ def sweep_run(
     atomic_write_text(run_dir / "members.json", json.dumps(members, indent=2))
     ckpts = Checkpoints(run_dir / "checkpoints")
     metrics_path = run_dir / "metrics.jsonl"
-    rows: list[dict] = []
-    done, restored = ckpts.restore_newest(abstract, report)
-    ckpts.set_aside(done, report)
-    runner = jax.jit(init)() if restored is None else restored
-    if restored is not None:
-        if metrics_path.exists():
-            rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line]
-            rows = [r for r in rows if r["update"] <= done]
-        report(f"resumed {run_dir} at update {done}/{config.num_updates}")
+    done, runner, rows = restore_or_init(
+        ckpts, abstract, init, metrics_path, config.num_updates, report
+    )
     if mesh is not None:
         from jaxplatoon.ppo.sharding import shard_members
 
