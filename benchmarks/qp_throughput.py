@@ -76,8 +76,9 @@ def ipm_status(method, t, u):
 
 
 def fusions_per_iteration(fn, *args, iterations_per_trip: int) -> float:
-    """Fused kernels in the body of the compiled program's largest while loop (the IPM's),
-    per interior-point iteration."""
+    """Fused kernels in the body of the compiled program's largest innermost while loop
+    (the IPM's; a batch run block by block nests it in the blocks' loop), per
+    interior-point iteration."""
     text = fn.lower(*args).compile().as_text()
     bodies = re.findall(r"while\(.*?body=%?([\w.\-]+)", text)
     counts = []
@@ -85,7 +86,8 @@ def fusions_per_iteration(fn, *args, iterations_per_trip: int) -> float:
         start = re.search(rf"\n%?{re.escape(body)} ", text)
         if start:
             comp = text[start.start() : text.index("\n}", start.start())]
-            counts.append(comp.count(" fusion("))
+            if " while(" not in comp:
+                counts.append(comp.count(" fusion("))
     return max(counts) / iterations_per_trip
 
 

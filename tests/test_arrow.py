@@ -2,6 +2,7 @@
 with the generic dense solver, gradients, layouts, early finishing, robustness."""
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -182,6 +183,54 @@ def test_rows_first_batches_equal_vmap_and_nested_vmap():
     shared = qps._replace(q0=qps.q0[0])
     x_s, _ = jax.jit(jax.vmap(solve, in_axes=in_axes))(shared)
     np.testing.assert_array_equal(np.asarray(x_s), np.asarray(x_v))
+
+
+def test_large_batches_run_block_by_block_with_the_same_solutions(monkeypatch):
+    """Under vmap a batch above ``BLOCK_LANES`` runs as a ``lax.map`` over blocks, padded
+    to whole blocks: the same solutions (to round-off: XLA fuses the loop inside the map
+    differently), iteration counts and flags as one loop, nested vmaps included."""
+    t, u, _ = testing.random_cbf_instances(jax.random.key(8), 203)
+    qps = jax.vmap(lambda t, u: cbf.arrow_form(_feasible(t), u))(t, u)
+
+    def solve(qp):
+        (x, y), info = arrow.solve(qp)
+        return x, y, info.iterations, info.converged
+
+    def scans(fn, *args):  # the lengths of every scan in the traced program, nested too
+        def walk(jaxpr):
+            for e in jaxpr.eqns:
+                if e.primitive.name == "scan":
+                    yield e.params["length"]
+                for v in e.params.values():
+                    for sub in v if isinstance(v, tuple | list) else (v,):
+                        if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                            yield from walk(sub.jaxpr)
+                        elif isinstance(sub, jax.extend.core.Jaxpr):
+                            yield from walk(sub)
+
+        return list(walk(jax.make_jaxpr(fn)(*args).jaxpr))
+
+    def one():  # a new function each time: jit caches traces per function, not per global
+        return jax.vmap(lambda qp: solve(qp))
+
+    whole = jax.jit(one())(qps)
+    assert scans(one(), qps) == []  # 203 <= 1024: one loop
+    monkeypatch.setattr(arrow, "BLOCK_LANES", 48)  # 5 blocks of 41, 2 lanes of padding
+    assert scans(one(), qps) == [5]
+    monkeypatch.setattr(arrow, "BLOCK_LANES", 16)  # nested (7, 29): the inner 29 in 2 blocks
+    grid = jax.tree.map(lambda v: v.reshape(7, 29, *v.shape[1:]), qps)
+    nested = jax.vmap(one())
+    assert scans(nested, grid) == [2]
+    for got in (jax.jit(one())(qps), jax.jit(nested)(grid)):
+        got = [
+            np.asarray(v).reshape(203, *v.shape[2:] if v.shape[0] == 7 else v.shape[1:])
+            for v in got
+        ]
+        np.testing.assert_allclose(got[0], whole[0], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(got[1], whole[1], rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(got[2], whole[2])
+        np.testing.assert_array_equal(got[3], whole[3])
+    assert np.asarray(whole[3]).all() and len(set(np.asarray(whole[2]).tolist())) > 1
 
 
 def test_finishing_early_returns_the_same_solution_in_fewer_iterations(instances):

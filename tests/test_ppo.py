@@ -404,21 +404,12 @@ def test_a_short_training_run_through_the_qpax_layer():
 def test_the_end_of_a_run_through_the_cli(tmp_path, capsys, monkeypatch):
     """train to completion (figures, evaluation, status), the "already complete" path,
     evaluate --run-dir on the complete run, evaluate a built-in controller, and si-eval.
-    The first train and the watchdog run are processes; the rest call ``cli.main``, the
-    function ``python -m jaxplatoon`` runs, in this process (no second import of JAX)."""
+    The first train is a process (``python -m jaxplatoon``, under the watchdog, with the
+    CLI's own compilation cache); the rest call ``cli.main``, the function that
+    ``python -m jaxplatoon`` runs, in this process (no second import of JAX)."""
     from jaxplatoon import cli
 
     monkeypatch.chdir(tmp_path)
-
-    def process(*args):
-        r = subprocess.run(
-            [sys.executable, "-m", "jaxplatoon", *args],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-        )
-        assert r.returncode == 0, (args, r.stderr[-3000:])
-        return r.stdout
 
     def run(*args):
         code = cli.main(list(args))
@@ -446,7 +437,23 @@ def test_the_end_of_a_run_through_the_cli(tmp_path, capsys, monkeypatch):
         "--run-dir",
         "run",
     ]
-    out = process("train", *tiny)
+    # the watchdog dumps every thread's stack while the command runs, and the command
+    # completes; with no JAX_COMPILATION_CACHE_DIR the CLI keeps its compiled programs in
+    # its own folder
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxplatoon", "--watchdog", "5", "train", *tiny],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=env,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "most recent call first" in r.stderr and "File " in r.stderr
+    cached = [f for f in (tmp_path / "xdg" / "jaxplatoon" / "xla").rglob("*") if f.is_file()]
+    assert cached, "the CLI wrote no compiled program to its cache folder"
+    out = r.stdout
     run_dir = tmp_path / "run"
     for name in (
         "config.json",
@@ -466,21 +473,7 @@ def test_the_end_of_a_run_through_the_cli(tmp_path, capsys, monkeypatch):
     again = run("train", *tiny)
     assert "is complete" in again and "# Evaluation" in again
     assert run("evaluate", "--run-dir", "run").count("| safe_rl |") == 5
-    # the watchdog dumps every thread's stack while a command runs, and the command completes;
-    # with no JAX_COMPILATION_CACHE_DIR the CLI keeps its compiled programs in its own folder
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    r = subprocess.run(
-        [sys.executable, "-m", "jaxplatoon", "--watchdog", "2", "evaluate", "--controller", "zero"],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        env=env,
-    )
-    assert r.returncode == 0 and r.stdout.count("| zero |") == 5, r.stderr[-2000:]
-    assert "most recent call first" in r.stderr and "File " in r.stderr
-    cached = [f for f in (tmp_path / "xdg" / "jaxplatoon" / "xla").rglob("*") if f.is_file()]
-    assert cached, "the CLI wrote no compiled program to its cache folder"
+    assert run("evaluate", "--controller", "zero").count("| zero |") == 5
     out = run("si-eval", "--steps", "30", "--platoons", "2", "--out", "si", "--drivers", "idm")
     rows = json.loads((tmp_path / "si" / "si_mse.json").read_text())
     assert [r["estimator"] for r in rows] == ["learned", "rls"]

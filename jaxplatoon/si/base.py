@@ -59,16 +59,16 @@ def scatter(pred: jax.Array, n: int, cav: int) -> jax.Array:
     return jnp.zeros((n,), pred.dtype).at[jnp.array(positions(n, cav))].set(pred)
 
 
-def _stack(trees):
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
-
 def stacked_init(init_one: Callable, n_pos: int, per_platoon: bool) -> Callable:
     """``init(key, num_platoons)``: one model per position from ``init_one(key)``, stacked,
-    and with ``per_platoon`` one such stack per platoon (leading platoon axis)."""
+    and with ``per_platoon`` one such stack per platoon (leading platoon axis).
+
+    The positions are one ``vmap`` over their keys, not a Python loop: the same draws
+    (a vmapped random function gives each key its own unbatched values), traced and
+    compiled once instead of once per position."""
 
     def positions_init(key):
-        return _stack([init_one(k) for k in jax.random.split(key, n_pos)])
+        return jax.vmap(init_one)(jax.random.split(key, n_pos))
 
     def init(key, num_platoons: int = 1):
         if per_platoon:
