@@ -14,47 +14,38 @@ SCRIPT = textwrap.dedent(
     import jax, numpy as np
     assert len(jax.devices()) == 2, jax.devices()
     import jaxplatoon as jp
-    from jaxplatoon.ppo import TrainConfig, make_chunk, make_trainer
-    from jaxplatoon.ppo.sharding import platoon_mesh, runner_shardings, shard_runner
+    from jaxplatoon.ppo import TrainConfig
+    from jaxplatoon.ppo.sharding import platoon_mesh, runner_shardings
 
     # heterogeneous drivers with one RLS model per platoon: every kind of runner field
     cfg = TrainConfig(num_envs=8, num_steps=32, total_timesteps=8 * 32 * 2, update_epochs=1,
                       num_minibatches=2, qp_method="exact", updates_per_chunk=2,
                       controller="safe_rl_si", estimator="rls",
                       platoon=jp.PlatoonConfig(heterogeneous=True))
-    init, update = make_trainer(cfg)
-    chunk = jax.jit(make_chunk(update, 2))
-    r0 = jax.jit(init)(jax.random.key(0))
-    r1, m1 = chunk(r0, 2)
-    rs = shard_runner(r0, cfg, platoon_mesh())
-    r2, m2 = chunk(rs, 2)  # the same jitted function on sharded inputs
+    # train_run without and with a mesh: the same rows, runners and checkpoints written
+    # from the split state; the per-platoon state stays split over both devices
+    import tempfile
+    from jaxplatoon.ppo.run import train_run
+    quiet = dict(report=lambda s: None, evaluate_at_end=False)
+    r1, rows = train_run(cfg, tempfile.mkdtemp(), **quiet)
+    d = tempfile.mkdtemp()
+    r2, rows_sharded = train_run(cfg, d, mesh=platoon_mesh(), **quiet)
+    for a, b in zip(rows, rows_sharded, strict=True):
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
     for a, b in zip(jax.tree.leaves((r1.agent, r1.si_state, r1.env_state)),
                     jax.tree.leaves((r2.agent, r2.si_state, r2.env_state)), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
-    for k in m1:
-        np.testing.assert_allclose(np.asarray(m1[k]), np.asarray(m2[k]), rtol=1e-4, atol=1e-5,
-                                   err_msg=k)
     for x in (r2.env_state.s, r2.obs, r2.env_params.cf.alpha, jax.tree.leaves(r2.si_state)[0]):
         assert len(x.sharding.device_set) == 2 and not x.sharding.is_fully_replicated, x.sharding
     assert r2.agent["log_std"].sharding.is_fully_replicated
     try:
         odd = cfg.replace(num_envs=3, num_steps=64, num_minibatches=1)
-        runner_shardings(odd, platoon_mesh(), r0)
+        runner_shardings(odd, platoon_mesh(), r1)
     except ValueError as e:
         assert "do not split evenly" in str(e), e
     else:
         raise AssertionError("3 platoons on 2 devices were accepted")
-    # the run directory path (train_run with a mesh): the same rows as without one,
-    # checkpoints written from the split state
-    import tempfile
-    from jaxplatoon.ppo.run import train_run
-    quiet = dict(report=lambda s: None, evaluate_at_end=False)
-    _, rows = train_run(cfg, tempfile.mkdtemp(), **quiet)
-    d = tempfile.mkdtemp()
-    _, rows_sharded = train_run(cfg, d, mesh=platoon_mesh(), **quiet)
-    for a, b in zip(rows, rows_sharded, strict=True):
-        for k in a:
-            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-5, err_msg=k)
     from jaxplatoon.ppo.checkpoint import load_run
     _, restored = load_run(d)
     assert int(restored.update) == 2
