@@ -186,9 +186,10 @@ def test_rows_first_batches_equal_vmap_and_nested_vmap():
 
 
 def test_large_batches_run_block_by_block_with_the_same_solutions(monkeypatch):
-    """Under vmap a batch above ``BLOCK_LANES`` runs as a ``lax.map`` over blocks, padded
-    to whole blocks: the same solutions (to round-off: XLA fuses the loop inside the map
-    differently), iteration counts and flags as one loop, nested vmaps included."""
+    """Under vmap a batch above ``BLOCK_LANES`` runs as a ``lax.map`` over blocks (as many
+    as divide the batch, else padded to whole blocks): the same solutions (to round-off:
+    XLA fuses the loop inside the map differently), iteration counts and flags as one
+    loop, nested vmaps included."""
     t, u, _ = testing.random_cbf_instances(jax.random.key(8), 203)
     qps = jax.vmap(lambda t, u: cbf.arrow_form(_feasible(t), u))(t, u)
 
@@ -215,21 +216,22 @@ def test_large_batches_run_block_by_block_with_the_same_solutions(monkeypatch):
 
     whole = jax.jit(one())(qps)
     assert scans(one(), qps) == []  # 203 <= 1024: one loop
-    monkeypatch.setattr(arrow, "BLOCK_LANES", 48)  # 5 blocks of 41, 2 lanes of padding
-    assert scans(one(), qps) == [5]
-    monkeypatch.setattr(arrow, "BLOCK_LANES", 16)  # nested (7, 29): the inner 29 in 2 blocks
+    monkeypatch.setattr(arrow, "BLOCK_LANES", 48)
+    assert scans(one(), qps) == [7]  # 203 = 7 x 29: 7 blocks, no padding
+    head = jax.tree.map(lambda v: v[:199], qps)
+    assert scans(one(), head) == [5]  # 199 is prime: 5 blocks of 40, one lane of padding
+    runs = [(jax.jit(one())(qps), slice(None)), (jax.jit(one())(head), slice(0, 199))]
+    monkeypatch.setattr(arrow, "BLOCK_LANES", 16)  # nested (7, 29): each 29 in 2 blocks of 15
     grid = jax.tree.map(lambda v: v.reshape(7, 29, *v.shape[1:]), qps)
     nested = jax.vmap(one())
     assert scans(nested, grid) == [2]
-    for got in (jax.jit(one())(qps), jax.jit(nested)(grid)):
-        got = [
-            np.asarray(v).reshape(203, *v.shape[2:] if v.shape[0] == 7 else v.shape[1:])
-            for v in got
-        ]
-        np.testing.assert_allclose(got[0], whole[0], rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(got[1], whole[1], rtol=1e-6, atol=1e-6)
-        np.testing.assert_array_equal(got[2], whole[2])
-        np.testing.assert_array_equal(got[3], whole[3])
+    flat = [np.asarray(v).reshape(203, *v.shape[2:]) for v in jax.jit(nested)(grid)]
+    for got, lanes in (*runs, (flat, slice(None))):
+        want = [np.asarray(v)[lanes] for v in whole]
+        np.testing.assert_allclose(np.asarray(got[0]), want[0], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(got[1]), want[1], rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(got[2]), want[2])
+        np.testing.assert_array_equal(np.asarray(got[3]), want[3])
     assert np.asarray(whole[3]).all() and len(set(np.asarray(whole[2]).tolist())) > 1
 
 

@@ -67,6 +67,22 @@ SCRIPT = textwrap.dedent(
         assert "3 sweep members do not split evenly over 2 devices" in str(e), e
     else:
         raise AssertionError("3 members on 2 devices were accepted")
+    # the safety layer's IPM on a batch split over the devices, above one block
+    # (arrow.BLOCK_LANES): each device solves its own lanes of every block, no all-gather
+    from jax.sharding import NamedSharding, PartitionSpec
+    from jaxplatoon import cbf, testing
+    from jaxplatoon.qp import arrow
+    def u_ipm(t, u):
+        return u + arrow.solve(cbf.arrow_form(cbf.feasible_surrogate(t)[0], u))[0][0]
+    t, u, _ = testing.random_cbf_instances(jax.random.key(0), 3 * arrow.BLOCK_LANES)
+    split = lambda a: jax.device_put(
+        a, NamedSharding(platoon_mesh(), PartitionSpec("platoons", *[None] * (a.ndim - 1))))
+    f = jax.jit(jax.vmap(u_ipm))
+    t_s, u_s = jax.tree.map(split, t), split(u)
+    assert "all-gather" not in f.lower(t_s, u_s).compile().as_text()
+    got = f(t_s, u_s)
+    assert len(got.sharding.device_set) == 2 and not got.sharding.is_fully_replicated
+    np.testing.assert_allclose(np.asarray(got), np.asarray(f(t, u)), rtol=1e-5, atol=1e-5)
     print("SHARDED OK")
     """
 )

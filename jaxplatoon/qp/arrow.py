@@ -11,7 +11,8 @@ with any trailing batch axes, so each operation covers every constraint of every
 at once and a reduction over the rows is a sum of contiguous (batch,) vectors. Under
 ``jax.vmap`` the solver loop moves the mapped axis behind the rows itself (a
 ``jax.custom_batching.custom_vmap`` rule); it measured 2.8 times faster than the
-row-minor layout vmap would give.
+row-minor layout vmap would give. A vmapped batch above :data:`BLOCK_LANES` problems runs
+block by block (:func:`_blocks`), so that each block's loop ends with its own slowest lane.
 
 The Newton matrix ``Q + G' diag(w) G`` (``w = z / s``) is an arrowhead:
 ``H_xx = q0 + sum a^2 w``, ``H_xr = a e w``, ``H_rr = d + e^2 w``. Eliminating the
@@ -212,21 +213,28 @@ def _blocks(loop, qp: ArrowQP, size: int, block: int):
 
     Each block's while loop stops when its own slowest lane does, instead of every lane
     waiting for the slowest of the whole batch, and its working set stays in cache: on
-    2 CPU cores a batch of 65,536 CBF-QPs ran 3 times faster in blocks of 1,024. Lanes
-    are independent, so the result is the same. The batch is padded to whole blocks with
-    copies of its last problem, and the copies are dropped."""
-    n = -(-size // block)
-    if n == 1:
+    2 CPU cores a batch of 65,536 CBF-QPs ran 4 times faster in blocks of 1,024. Lanes
+    are independent, so the result is the same. Block ``j`` holds lanes ``j, j + n,
+    j + 2n, ...`` (n blocks), so a batch split over devices in contiguous pieces stays
+    split inside every block: each device solves its own lanes of each block. The block
+    count is the smallest one, up to twice the fewest, that divides the batch; failing
+    that, the batch is padded to whole blocks with copies of its last problem, and the
+    copies dropped (padding a split batch costs the devices an exchange)."""
+    fewest = -(-size // block)
+    if fewest == 1:
         return loop(qp)
+    n = next((k for k in range(fewest, 2 * fewest + 1) if size % k == 0), fewest)
     per = -(-size // n)
     pad = n * per - size
 
-    def split(v):
+    def split(v):  # (..., size) -> (n, ..., per)
         v = jnp.concatenate([v, jnp.repeat(v[..., -1:], pad, axis=-1)], -1) if pad else v
-        return jnp.moveaxis(v.reshape(*v.shape[:-1], n, per), -2, 0)
+        return jnp.moveaxis(v.reshape(*v.shape[:-1], per, n), -1, 0)
 
-    out = jax.lax.map(loop, ArrowQP(*map(split, qp)))
-    return tuple(jnp.moveaxis(v, 0, -2).reshape(*v.shape[1:-1], n * per)[..., :size] for v in out)
+    def join(v):  # (n, ..., per) -> (..., size)
+        return jnp.moveaxis(v, 0, -1).reshape(*v.shape[1:-1], per * n)[..., :size]
+
+    return tuple(map(join, jax.lax.map(loop, ArrowQP(*map(split, qp)))))
 
 
 @functools.cache
