@@ -113,8 +113,8 @@ def main():
             for method in methods:
                 fwd, bwd = forward_fn(method), backward_fn(method)
                 fargs = (t, u)
-                c_f, t_f = timeit(fwd, *fargs, repeats=2, min_time=0.1)
-                c_b, t_b = timeit(bwd, *fargs, repeats=2, min_time=0.1)
+                c_f, t_f = timeit(fwd, *fargs, repeats=5, min_time=0.2)
+                c_b, t_b = timeit(bwd, *fargs, repeats=5, min_time=0.2)
                 x = np.asarray(fwd(*fargs), np.float64)
                 grads = jax.tree.leaves(bwd(*fargs))
                 row = {
