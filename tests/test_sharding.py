@@ -79,7 +79,8 @@ SCRIPT = textwrap.dedent(
         a, NamedSharding(platoon_mesh(), PartitionSpec("platoons", *[None] * (a.ndim - 1))))
     f = jax.jit(jax.vmap(u_ipm))
     t_s, u_s = jax.tree.map(split, t), split(u)
-    assert "all-gather" not in f.lower(t_s, u_s).compile().as_text()
+    hlo = f.lower(t_s, u_s).compile().as_text()
+    assert "while" in hlo and "all-gather" not in hlo
     got = f(t_s, u_s)
     assert len(got.sharding.device_set) == 2 and not got.sharding.is_fully_replicated
     np.testing.assert_allclose(np.asarray(got), np.asarray(f(t, u)), rtol=1e-5, atol=1e-5)
