@@ -17,7 +17,9 @@ Instances: :func:`jaxplatoon.testing.random_cbf_instances` (n = 5, 3 variables, 
 constraints; plausible and adversarial states, infeasible ones replaced by the filter's
 surrogate).
 
-Run: ``python benchmarks/qp_throughput.py`` (``make bench``); ``--quick`` for a short run.
+Run: ``python benchmarks/qp_throughput.py`` (``make bench``); ``--quick`` for a short run;
+``--block-lanes N`` sets ``arrow.BLOCK_LANES`` (e.g. 1000000: every batch in one loop, the
+solver before its blocks) and writes ``qp_throughput_block<N>`` instead.
 """
 
 from __future__ import annotations
@@ -95,7 +97,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--batches", default="1,256,4096,65536")
     ap.add_argument("--quick", action="store_true", help="batches 1,4096 only")
+    ap.add_argument("--block-lanes", type=int, help="arrow.BLOCK_LANES for this run")
     args = ap.parse_args()
+    if args.block_lanes is not None:
+        arrow.BLOCK_LANES = args.block_lanes
     batches = [1, 4096] if args.quick else [int(b) for b in args.batches.split(",")]
     methods = ["ipm", "ipm-dense", "exact", "qpax-e", "qpax-i"]
     meta = machine()
@@ -147,7 +152,7 @@ def main():
                 r["fwd_bwd_ratio_to_best_qpax"] = r["fwd_bwd_qp_per_s"] / best_b
             rows += block
     save(
-        "qp_throughput",
+        "qp_throughput" if args.block_lanes is None else f"qp_throughput_block{args.block_lanes}",
         meta,
         rows,
         [
