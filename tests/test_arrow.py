@@ -220,6 +220,7 @@ def test_large_batches_run_block_by_block_with_the_same_solutions(monkeypatch):
     assert scans(one(), qps) == [7]  # 203 = 7 x 29: 7 blocks, no padding
     head = jax.tree.map(lambda v: v[:199], qps)
     assert scans(one(), head) == [5]  # 199 is prime: 5 blocks of 40, one lane of padding
+    assert jax.jit(one())(jax.tree.map(lambda v: v[:0], qps))[0].shape == (0,)  # empty
     runs = [(jax.jit(one())(qps), slice(None)), (jax.jit(one())(head), slice(0, 199))]
     monkeypatch.setattr(arrow, "BLOCK_LANES", 16)  # nested (7, 29): each 29 in 2 blocks of 15
     grid = jax.tree.map(lambda v: v.reshape(7, 29, *v.shape[1:]), qps)

@@ -221,7 +221,7 @@ def _blocks(loop, qp: ArrowQP, size: int, block: int):
     that, the batch is padded to whole blocks with copies of its last problem, and the
     copies dropped (padding a split batch costs the devices an exchange)."""
     fewest = -(-size // block)
-    if fewest == 1:
+    if fewest <= 1:  # one block, or an empty batch
         return loop(qp)
     n = next((k for k in range(fewest, 2 * fewest + 1) if size % k == 0), fewest)
     per = -(-size // n)
