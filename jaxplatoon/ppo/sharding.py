@@ -134,10 +134,18 @@ def member_mesh(devices=None) -> Mesh:
     return Mesh(np.array(devices), (MEMBERS,))
 
 
+def member_sharding(tree, mesh: Mesh) -> NamedSharding:
+    """The sharding of ``tree`` (arrays or ``jax.ShapeDtypeStruct``, every leaf with a
+    leading member axis): that axis split over the mesh. Refuses a member count that does
+    not split evenly over the devices, so a caller can check before compiling."""
+    n_dev, (axis,) = mesh.devices.size, mesh.axis_names
+    sizes = sorted({x.shape[0] for x in jax.tree.leaves(tree)})
+    if len(sizes) != 1 or sizes[0] % n_dev:
+        counts = ", ".join(map(str, sizes))
+        raise ValueError(f"{counts} sweep members do not split evenly over {n_dev} devices")
+    return NamedSharding(mesh, PartitionSpec(axis))
+
+
 def shard_members(tree, mesh: Mesh):
     """``tree`` (every leaf with a leading member axis) split on that axis over the mesh."""
-    n_dev, (axis,) = mesh.devices.size, mesh.axis_names
-    sizes = {x.shape[0] for x in jax.tree.leaves(tree)}
-    if len(sizes) != 1 or next(iter(sizes)) % n_dev:
-        raise ValueError(f"{sorted(sizes)} sweep members do not split evenly over {n_dev} devices")
-    return place(tree, NamedSharding(mesh, PartitionSpec(axis)))
+    return place(tree, member_sharding(tree, mesh))

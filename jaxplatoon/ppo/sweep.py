@@ -47,7 +47,7 @@ from jaxplatoon.ppo.checkpoint import Checkpoints, saved_steps, write_config
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.memory import preflight
 from jaxplatoon.ppo.run import restore_or_init
-from jaxplatoon.ppo.sharding import abstract_on
+from jaxplatoon.ppo.sharding import abstract_on, member_sharding
 from jaxplatoon.ppo.train import Hyper, hyper, make_chunk, make_trainer
 
 SWEEPABLE = (
@@ -304,14 +304,7 @@ def sweep_run(
     if max(saved_steps(run_dir / "checkpoints"), default=0) < config.num_updates:
         placed = abstract  # checked before anything is allocated or written
         if mesh is not None:
-            from jax.sharding import NamedSharding, PartitionSpec
-
-            if len(members) % mesh.devices.size:
-                raise ValueError(
-                    f"{len(members)} sweep members do not split evenly over "
-                    f"{mesh.devices.size} devices"
-                )
-            placed = abstract_on(abstract, NamedSharding(mesh, PartitionSpec(*mesh.axis_names)))
+            placed = abstract_on(abstract, member_sharding(abstract, mesh))
         what = f"a sweep of {len(members)} members on {config.num_envs} platoons each"
         preflight(run_chunk, placed, config.updates_per_chunk, what, report, mesh)
     run_dir.mkdir(parents=True, exist_ok=True)

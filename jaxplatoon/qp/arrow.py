@@ -215,9 +215,9 @@ def _blocks(loop, qp: ArrowQP, size: int, block: int):
     waiting for the slowest of the whole batch, and its working set stays in cache: on
     2 CPU cores a batch of 65,536 CBF-QPs ran 4 to 6 times faster in blocks of 1,024. Lanes
     are independent, so the solutions are the same to round-off (XLA fuses the loop inside
-    the map differently). Block ``j`` holds lanes ``j, j + n,
-    j + 2n, ...`` (n blocks), so a batch split over devices in contiguous pieces stays
-    split inside every block: each device solves its own lanes of each block. The block
+    the map differently). Block ``j`` holds lanes ``j, j + n, j + 2n, ...`` (n blocks), so
+    a batch split over devices in contiguous pieces stays split inside every block: each
+    device solves its own lanes of each block. The block
     count is the smallest one, up to twice the fewest, that divides the batch; failing
     that, the batch is padded to whole blocks with copies of its last problem, and the
     copies dropped (padding a split batch costs the devices an exchange)."""
