@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxplatoon as jp
-from jaxplatoon import si
+from jaxplatoon import initializers, si
 from jaxplatoon.si import evaluate, learned, replay, rls
 
 TRUE = np.array([0.6 * 15 * np.pi / 30, 1.5, 0.9])  # OVM linearisation (0.9425, 1.5, 0.9)
@@ -153,6 +153,33 @@ def test_identification_never_produces_nan_on_constant_data():
     st_l, losses = _fit_learned(x[:1000], y[:1000], learned.LearnedSIConfig(buffer=1000), 500)
     assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree.leaves(st_l.weights))
     assert np.isfinite(np.asarray(losses)).all()
+
+
+def test_the_bias_mlp_starts_as_flax_default_initialisation_bit_for_bit():
+    """The MLP's kernels are drawn flat (faster to compile) yet equal, bit for bit, those of
+    the same MLP with flax's own initialisers (lecun normal, and the 0.01 fan-in normal of
+    the output layer), alone and vmapped over models as ``stacked_init`` draws them."""
+    import flax.linen as nn
+
+    class FlaxDefault(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            for h in (100, 50):
+                x = nn.tanh(nn.Dense(h)(x))
+            out = nn.initializers.variance_scaling(0.01, "fan_in", "normal")
+            return nn.Dense(1, kernel_init=out)(x)[..., 0]
+
+    x = jnp.zeros((1, 3))
+    keys = jax.random.split(jax.random.key(4), 3)
+    ours = jax.jit(jax.vmap(lambda k: learned.BiasMLP().init(k, x)))(keys)
+    flax_default = jax.jit(jax.vmap(lambda k: FlaxDefault().init(k, x)))(keys)
+    leaves = jax.tree.leaves(ours)
+    assert len(leaves) == 6 and jax.tree.structure(ours) == jax.tree.structure(flax_default)
+    for a, b in zip(leaves, jax.tree.leaves(flax_default), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.asarray(ours["params"]["Dense_0"]["kernel"]).std() > 0.1  # a real draw
+    with pytest.raises(ValueError, match="distribution must be"):
+        initializers.variance_scaling(1.0, "uniform")
 
 
 def test_replay_ring_buffer_wraps_and_skips_masked_rows():

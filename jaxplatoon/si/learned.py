@@ -22,6 +22,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import optax
 
+from jaxplatoon import initializers
 from jaxplatoon.config import require
 from jaxplatoon.si.base import Estimator, model_estimator
 from jaxplatoon.si.nominal import physics
@@ -62,10 +63,8 @@ class BiasMLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for h in self.hidden:
-            x = nn.tanh(nn.Dense(h)(x))
-        return nn.Dense(1, kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "normal"))(
-            x
-        )[..., 0]
+            x = nn.tanh(nn.Dense(h, kernel_init=initializers.lecun_normal())(x))
+        return nn.Dense(1, kernel_init=initializers.variance_scaling(0.01, "normal"))(x)[..., 0]
 
 
 class LearnedSIState(NamedTuple):
