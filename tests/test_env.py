@@ -213,7 +213,8 @@ def test_grid_windows_are_whole_steps_with_the_odd_step_active(duration):
     holding, then the HDV's own model again."""
     k = round(duration / 0.1)
     params = jp.scenario_params(jp.make_params(), jp.grid_cell(1, 3.0, duration, -1.0))
-    traj, _ = jp.simulate("zero", params, jax.random.key(0), steps=k + 5)
+    # one rollout length for every duration (and test_s2_surge_profile): one compilation
+    traj, _ = jp.simulate("zero", params, jax.random.key(0))
     a1 = np.asarray(traj.a[0, :, 1])
     k_on = math.ceil(k / 2)
     np.testing.assert_array_equal(a1[:k_on], -3.0)

@@ -36,13 +36,6 @@ def _leaves_equal(a, b):
     )
 
 
-@pytest.mark.parametrize("qp", ["exact"])  # the IPM: in the vmapped safe_rl_si test below
-def test_ppo_ratio_is_one_before_the_first_update(qp):
-    init, update = make_trainer(SMALL.replace(qp_method=qp))
-    _, m = jax.jit(update)(jax.jit(init)(jax.random.key(0)))
-    assert float(m["ratio_first_max_dev"]) <= 1e-5
-
-
 @pytest.mark.parametrize("qp", ["ipm", "exact"])
 def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
     cfg = SMALL.replace(qp_method=qp)
@@ -79,6 +72,9 @@ def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
 def test_training_updates_cbf_gains_and_stays_finite():
     train = jax.jit(make_train(SMALL))
     runner, m = train(jax.random.key(1))
+    # before each update's first minibatch step the policy is the one that acted: the
+    # stored log-probs are what the loss recomputes through the layer, ratio 1
+    assert float(np.max(np.asarray(m["ratio_first_max_dev"]))) <= 1e-5
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(runner.agent))
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(m))
     init_raw = cbf.init_cbf_params(2)
@@ -186,27 +182,11 @@ def test_same_seed_same_result():
     assert not _leaves_equal(r1.agent, r3.agent)
 
 
-def test_vmapped_seeds_equal_seeds_run_one_by_one():
-    train = make_train(SMALL.replace(controller="ppo"))
-    keys = jax.random.split(jax.random.key(5), 2)
-    rv, mv = jax.jit(jax.vmap(train))(keys)
-    for i in range(2):
-        ri, mi = jax.jit(train)(keys[i])
-        for a, b in zip(jax.tree.leaves(rv.agent), jax.tree.leaves(ri.agent), strict=True):
-            np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b), rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(
-            np.asarray(mv["mean_step_reward"])[i],
-            np.asarray(mi["mean_step_reward"]),
-            rtol=1e-4,
-            atol=1e-4,
-        )
-
-
 def test_vmapped_safe_rl_si_seeds_do_not_interact():
     """The paper preset's method (IPM safety layer, learned SI inside the scan) at a small
     size, over two updates, vmapped over seeds:
     a seed trains the same whether it sits first or second in the batch and whoever its
-    neighbour is (one compilation; the ppo test above compares with unbatched runs)."""
+    neighbour is, and as it trains alone, unbatched."""
     cfg = PRESETS["paper"].replace(  # the paper's choices (IPM, learned SI), two updates
         num_steps=16,
         total_timesteps=4 * 16 * 2,
@@ -228,27 +208,35 @@ def test_vmapped_safe_rl_si_seeds_do_not_interact():
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(ma["mean_step_reward"][1], mb["mean_step_reward"][0], rtol=1e-5)
     assert not np.allclose(np.asarray(ra.agent["log_std"])[0], np.asarray(rb.agent["log_std"])[1])
+    alone, m_alone = jax.jit(make_train(cfg))(k1)
+    for a, b in zip(
+        jax.tree.leaves((ra.agent, ra.si_state)),
+        jax.tree.leaves((alone.agent, alone.si_state)),
+        strict=True,
+    ):
+        np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(ma["mean_step_reward"][1], m_alone["mean_step_reward"], rtol=1e-4)
     # through the IPM layer too, the stored log-prob is what the update recomputes
     assert float(np.max(np.asarray(ma["ratio_first_max_dev"])[:, 0])) <= 1e-5
 
 
 def test_a_short_last_chunk_reuses_the_compiled_chunk():
-    """``make_chunk``: 1 update through the 3-update program equals the first of 3, its
-    unused metric rows are zero, and the one program served both (no second compile)."""
-    cfg = SMALL.replace(controller="ppo", num_envs=4, num_steps=16, update_epochs=1)
-    init, update = make_trainer(cfg)
-    chunk = jax.jit(ppo_train.make_chunk(update, 3))
+    """``make_chunk``: 1 update through the 2-update program equals the first of 2, its
+    unused metric rows are zero, and the one program served both (no second compile).
+    (SMALL's own chunk size: ``train_run`` compiles the same program.)"""
+    init, update = make_trainer(SMALL)
+    chunk = jax.jit(ppo_train.make_chunk(update, SMALL.updates_per_chunk))
     runner = jax.jit(init)(jax.random.key(0))
-    r3, m3 = chunk(runner, 3)
+    r2, m2 = chunk(runner, 2)
     r1, m1 = chunk(runner, 1)
     assert chunk._cache_size() == 1
     r_ref, m_ref = jax.jit(update)(runner)
-    assert _leaves_equal(r1.agent, r_ref.agent) and not _leaves_equal(r1.agent, r3.agent)
+    assert _leaves_equal(r1.agent, r_ref.agent) and not _leaves_equal(r1.agent, r2.agent)
     for k, v in m1.items():
         np.testing.assert_array_equal(np.asarray(v)[0], np.asarray(m_ref[k]), err_msg=k)
-        np.testing.assert_array_equal(np.asarray(v)[0], np.asarray(m3[k])[0], err_msg=k)
+        np.testing.assert_array_equal(np.asarray(v)[0], np.asarray(m2[k])[0], err_msg=k)
         assert not np.asarray(v)[1:].any(), k
-    assert [int(u) for u in m3["update"]] == [1, 2, 3]
+    assert [int(u) for u in m2["update"]] == [1, 2]
 
 
 def test_resume_equals_uninterrupted(tmp_path):
