@@ -8,6 +8,9 @@ the same way.
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
+
 from jaxplatoon import env
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.io import markdown_table
@@ -30,22 +33,31 @@ def evaluate_controllers(
     controllers: dict, platoon: PlatoonConfig, key, num_platoons=64, scenarios=None
 ):
     """Metrics of each controller on the training scenario and on each scenario of
-    ``scenarios`` (default :func:`scenario_suite`), all scenarios in one vmapped call."""
+    ``scenarios`` (default :func:`scenario_suite`): per controller one vmapped call (one
+    compilation), ``num_platoons`` platoons of the training scenario then one platoon per
+    scenario, each with the key it would get simulated on its own."""
     scenarios = scenario_suite() if scenarios is None else scenarios
     base = env.make_params(platoon.replace(heterogeneous=False))
     dists = list(scenarios.values())
-    sp = env.scenario_batch(base, dists)
+    B, S = num_platoons, len(dists)
+    params = jax.tree.map(
+        lambda b, s: jnp.concatenate([jnp.broadcast_to(b, (B, *jnp.shape(b))), s]),
+        base,
+        env.scenario_batch(base, dists),
+    )
+    keys = jnp.concatenate([jax.random.split(key, B), jax.random.split(key, S)])
     out = {}
     for name, pol in controllers.items():
         res = {}
-        _, m = simulate(pol, base, key, num_platoons=num_platoons)
+        _, both = simulate(pol, params, keys, batched_params=True)
+        m = jax.tree.map(lambda x: x[:B], both)
         res["training scenario"] = {
             "mean_return": float(m["return"].mean()),
             "collision_rate": float(m["collision"].mean()),
             "mean_headway": float(m["mean_headway"].mean()),
             "string_stability": float(m["string_stability"].mean()),
         }
-        _, m = simulate(pol, sp, key, num_platoons=len(dists), batched_params=True)
+        m = jax.tree.map(lambda x: x[B:], both)
         for i, sname in enumerate(scenarios):
             res[sname] = {
                 "collision": bool(m["collision"][i]),

@@ -106,7 +106,7 @@ def simulate(
     params: env_lib.EnvParams,
     key: jax.Array,
     *,
-    num_platoons: int = 1,
+    num_platoons: int | None = None,
     steps: int | None = None,
     batched_params: bool = False,
 ):
@@ -118,8 +118,9 @@ def simulate(
       params: :class:`~jaxplatoon.env.EnvParams`. With ``batched_params=True`` every array
         leaf carries a leading axis of size ``num_platoons`` (e.g. a grid of disturbances
         or heterogeneous drivers).
-      key: PRNG key; each platoon gets its own split.
-      num_platoons: batch size B.
+      key: PRNG key; each platoon gets its own split. Or a batch of keys (shape (B,)),
+        one per platoon.
+      num_platoons: batch size B (default: 1, or the number of keys given).
       steps: rollout length T (default: ``params.episode_steps``).
 
     Returns:
@@ -133,7 +134,13 @@ def simulate(
       False
     """
     T = params.episode_steps if steps is None else int(steps)
-    keys = jax.random.split(key, num_platoons)
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if key.ndim == (1 if typed else 2):  # a batch of keys
+        if num_platoons not in (None, key.shape[0]):
+            raise ValueError(f"simulate: {key.shape[0]} keys given for num_platoons={num_platoons}")
+        keys = key
+    else:
+        keys = jax.random.split(key, 1 if num_platoons is None else num_platoons)
     return _compiled(controller, T, batched_params)(keys, params)
 
 

@@ -341,6 +341,35 @@ def test_simulate_does_not_retrace_for_the_same_controller():
     _, m2 = jp.simulate(controller, p, jax.random.key(1), num_platoons=2, steps=5)
     assert len(traces) == 1
     assert not np.array_equal(np.asarray(m1["return"]), np.asarray(m2["return"]))
+    # a batch of keys, one per platoon: the same program and the same platoons
+    _, m3 = jp.simulate(controller, p, jax.random.split(jax.random.key(1), 2), steps=5)
+    assert len(traces) == 1
+    np.testing.assert_array_equal(np.asarray(m3["return"]), np.asarray(m2["return"]))
+    with pytest.raises(ValueError, match="2 keys given for num_platoons=3"):
+        jp.simulate(controller, p, jax.random.split(jax.random.key(1), 2), num_platoons=3)
+
+
+def test_evaluation_rows_are_the_simulations_of_each_scenario_on_its_own():
+    """evaluate_controllers runs the training scenario and every test scenario in one
+    vmapped call; each row equals that scenario simulated on its own with the same key
+    (to float32 round-off of the sums), so no platoon got another's params or key (the
+    test scenarios have no noise: there the params decide)."""
+    from jaxplatoon import evaluation
+
+    key, pc = jax.random.key(3), jp.PlatoonConfig()
+    suite = evaluation.scenario_suite()
+    ev = evaluation.evaluate_controllers({"cf": "car_following"}, pc, key, num_platoons=8)["cf"]
+    base = jp.make_params(pc)
+    _, m = jp.simulate("car_following", base, key, num_platoons=8)
+    np.testing.assert_allclose(ev["training scenario"]["mean_return"], m["return"].mean(), 1e-5)
+    np.testing.assert_allclose(ev["training scenario"]["mean_headway"], m["mean_headway"].mean())
+    keys = jax.random.split(key, len(suite))
+    for i, (name, dist) in enumerate(suite.items()):
+        _, m = jp.simulate("car_following", jp.scenario_params(base, dist), keys[i : i + 1])
+        np.testing.assert_allclose(ev[name]["return"], float(m["return"][0]), rtol=1e-5)
+        np.testing.assert_allclose(ev[name]["min_spacing"], m["min_spacing"][0], atol=1e-3)
+    returns = [ev[name]["return"] for name in suite]
+    assert len(set(returns)) == len(returns)  # four different scenarios
 
 
 def test_rollout_metrics_on_a_hand_built_trajectory():
