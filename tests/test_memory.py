@@ -50,6 +50,8 @@ def test_a_run_that_cannot_fit_fails_before_it_starts_with_the_estimate(
     monkeypatch.chdir(tmp_path)
     args = ["train", "--controller", "ppo", "--num-envs", "8", "--num-steps", "16"]
     args += ["--total-timesteps", "256", "--update-epochs", "1", "--num-minibatches", "2"]
+    args += ["--updates-per-chunk", "2"]
+    assert cli._config(cli.build_parser().parse_args(args)) == CFG  # the same program
     assert cli.main([*args, "--run-dir", "cli"]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "needs an estimated" in err, err
