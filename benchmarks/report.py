@@ -81,7 +81,9 @@ def controller_flops(controller: str) -> dict:
     zeros = jnp.zeros((mb_cfg.num_steps, cfg.num_envs))
     data = jax.tree.map(lambda x: x.reshape((mb, *x.shape[2:])), (traj, zeros, zeros))
     minibatch = _flops(
-        lambda r, d: T.sgd_epochs(c_mb, r.agent, r.opt_state, d, r.env_params, jax.random.key(3)),
+        lambda r, d: T.sgd_epochs(
+            c_mb, T.hyper(mb_cfg), r.agent, r.opt_state, d, r.env_params, jax.random.key(3)
+        ),
         runner,
         data,
     )

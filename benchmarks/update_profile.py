@@ -74,7 +74,7 @@ def main():
 
     def epochs(c):
         return lambda r, d: T.sgd_epochs(
-            c, r.agent, r.opt_state, d, r.env_params, jax.random.key(2)
+            c, T.hyper(c.config), r.agent, r.opt_state, d, r.env_params, jax.random.key(2)
         )
 
     n_mb = cfg.update_epochs * cfg.num_minibatches
