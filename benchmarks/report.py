@@ -28,8 +28,8 @@ import time
 from functools import partial
 
 import jax
-import jax.numpy as jnp
 from _common import RESULTS, machine
+from update_profile import flat_data, rollout
 
 from jaxplatoon.io import atomic_write_text, format_cell, markdown_table
 from jaxplatoon.ppo import PRESETS
@@ -64,28 +64,29 @@ def _flops(fn, *args) -> float:
     return float(cost["flops"])
 
 
-def controller_flops(controller: str) -> dict:
-    """FLOPs of one environment step (all platoons) and one minibatch step, paper preset."""
-    cfg = PRESETS["paper"].replace(controller=controller)
+def controller_flops(controller: str, cfg=None, flops=_flops) -> dict:
+    """FLOPs of one environment step (all platoons) and one minibatch step, paper preset
+    (or ``cfg``). XLA's count does not depend on the data, so the programs are lowered for
+    abstract arguments (``jax.eval_shape``); ``flops(fn, *args)`` counts one program."""
+    cfg = PRESETS["paper"].replace(controller=controller) if cfg is None else cfg
     c = T.components(cfg)
-    runner = jax.jit(partial(T.init_runner, c))(jax.random.key(0))
-    step = _flops(lambda r, k: T.env_step(c, r, k), runner, jax.random.key(1))
+    runner = jax.eval_shape(partial(T.init_runner, c), jax.random.key(0))
+    step = flops(lambda r, k: T.env_step(c, r, k), runner, jax.random.key(1))
     mb = cfg.batch_size // cfg.num_minibatches
     # one minibatch: the epoch and minibatch loops run once each on mb transitions
     mb_cfg = cfg.replace(num_steps=mb // cfg.num_envs, update_epochs=1, num_minibatches=1)
     c_mb = c._replace(config=mb_cfg)
     keys = jax.random.split(jax.random.key(2), mb_cfg.num_steps)
-    _, traj = jax.jit(
-        lambda r: jax.lax.scan(lambda r, k: T.env_step(c_mb, r, k, r.env_params), r, keys)
-    )(runner)
-    zeros = jnp.zeros((mb_cfg.num_steps, cfg.num_envs))
-    data = jax.tree.map(lambda x: x.reshape((mb, *x.shape[2:])), (traj, zeros, zeros))
-    minibatch = _flops(
+
+    def flat_rollout(r):
+        return flat_data(rollout(c_mb, keys)(r)[1])
+
+    minibatch = flops(
         lambda r, d: T.sgd_epochs(
             c_mb, T.hyper(mb_cfg), r.agent, r.opt_state, d, r.env_params, jax.random.key(3)
         ),
         runner,
-        data,
+        jax.eval_shape(flat_rollout, runner),
     )
     per_transition = step / cfg.num_envs + cfg.update_epochs * minibatch / mb
     return {

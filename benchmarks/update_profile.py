@@ -41,21 +41,28 @@ def timed(fn, *args):
     return compile_s, best
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--qp", default="ipm")
-    ap.add_argument("--preset", default="paper", choices=sorted(PRESETS))
-    args = ap.parse_args()
-    cfg = PRESETS[args.preset].replace(controller="safe_rl_si", qp_method=args.qp)
+def rollout(c, keys):
+    """The rollout scan of ``len(keys)`` environment steps of every platoon."""
+    return lambda r: jax.lax.scan(lambda r, k: T.env_step(c, r, k, r.env_params), r, keys)
+
+
+def flat_data(traj):
+    """The rollout flattened to (T*B, ...) with zero advantages and targets, as
+    ``sgd_epochs`` takes it."""
+    flat = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), traj)
+    zeros = jnp.zeros(jax.tree.leaves(flat)[0].shape[:1])
+    return flat, zeros, zeros
+
+
+def pieces(cfg, runner, data) -> list:
+    """``(name, fn, args)`` of each timed piece of one update of ``cfg``, from its runner
+    and :func:`flat_data` of a rollout (arrays, or ``jax.eval_shape`` structures to
+    trace)."""
     c = T.components(cfg)
     c_exact = c._replace(safe_action=safety.make_safe_action("exact"))
     no_si = c.estimator._replace(observe=lambda key, state, x, y, mask: (state, None))
     c_no_si = c._replace(estimator=no_si)
-    runner = jax.jit(partial(T.init_runner, c))(jax.random.key(0))
     keys = jax.random.split(jax.random.key(1), cfg.num_steps)
-
-    def rollout(c):
-        return lambda r: jax.lax.scan(lambda r, k: T.env_step(c, r, k, r.env_params), r, keys)
 
     def si_steps(r):
         st = r.env_state
@@ -67,10 +74,7 @@ def main():
 
         return jax.lax.scan(body, r.si_state, keys)
 
-    _, traj = jax.jit(rollout(c))(runner)
-    T_, B = cfg.num_steps, cfg.num_envs
-    zeros = jnp.zeros((T_, B))
-    data = jax.tree.map(lambda x: x.reshape((T_ * B, *x.shape[2:])), (traj, zeros, zeros))
+    T_ = cfg.num_steps
 
     def epochs(c):
         return lambda r, d: T.sgd_epochs(
@@ -78,17 +82,30 @@ def main():
         )
 
     n_mb = cfg.update_epochs * cfg.num_minibatches
-    pieces = [
-        (f"rollout, {T_} steps", rollout(c), (runner,)),
-        ("rollout without the SI step", rollout(c_no_si), (runner,)),
-        ("rollout with the exact QP", rollout(c_exact), (runner,)),
+    return [
+        (f"rollout, {T_} steps", rollout(c, keys), (runner,)),
+        ("rollout without the SI step", rollout(c_no_si, keys), (runner,)),
+        ("rollout with the exact QP", rollout(c_exact, keys), (runner,)),
         (f"SI step alone, {T_} Adam steps", si_steps, (runner,)),
         (f"minibatch epochs, {n_mb} steps", epochs(c), (runner, data)),
         ("minibatch epochs with the exact QP", epochs(c_exact), (runner, data)),
         ("whole update", partial(T.update, c), (runner,)),
     ]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--qp", default="ipm")
+    ap.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    args = ap.parse_args()
+    cfg = PRESETS[args.preset].replace(controller="safe_rl_si", qp_method=args.qp)
+    c = T.components(cfg)
+    runner = jax.jit(partial(T.init_runner, c))(jax.random.key(0))
+    keys = jax.random.split(jax.random.key(1), cfg.num_steps)
+    _, traj = jax.jit(rollout(c, keys))(runner)
+    T_, B = cfg.num_steps, cfg.num_envs
     rows = []
-    for name, fn, fn_args in pieces:
+    for name, fn, fn_args in pieces(cfg, runner, flat_data(traj)):
         compile_s, run_s = timed(fn, *fn_args)
         rows.append({"piece": name, "compile_s": compile_s, "run_ms": 1e3 * run_s})
         print(rows[-1], flush=True)

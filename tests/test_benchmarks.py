@@ -1,0 +1,41 @@
+"""The benchmarks call trainer internals (``env_step``, ``sgd_epochs``, ...) that tests do
+not pin; here their programs are traced against the library as it is, at a tiny size and
+without compiling, so a changed signature fails here rather than in ``make bench``."""
+
+import importlib
+import sys
+from pathlib import Path
+
+import jax
+
+from jaxplatoon.ppo import TrainConfig
+from jaxplatoon.ppo import train as T
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+report = importlib.import_module("report")  # an import error fails here, never skips
+update_profile = importlib.import_module("update_profile")
+
+TINY = TrainConfig(num_envs=4, num_steps=8, total_timesteps=64, update_epochs=1, num_minibatches=2)
+
+
+def test_update_profile_pieces_trace():
+    c = T.components(TINY)
+    runner = jax.eval_shape(lambda k: T.init_runner(c, k), jax.random.key(0))
+    keys = jax.random.split(jax.random.key(1), TINY.num_steps)
+    traj = jax.eval_shape(update_profile.rollout(c, keys), runner)[1]
+    data = jax.eval_shape(update_profile.flat_data, traj)
+    pieces = update_profile.pieces(TINY, runner, data)
+    assert len(pieces) == 7
+    for name, fn, args in pieces:
+        assert jax.tree.leaves(jax.eval_shape(fn, *args)), name
+
+
+def test_report_flop_counts_trace():
+    traced = []
+
+    def flops(fn, *args):
+        traced.append(jax.eval_shape(fn, *args))
+        return 1.0
+
+    row = report.controller_flops("safe_rl_si", cfg=TINY, flops=flops)
+    assert len(traced) == 2 and row["flops_per_transition"] > 0
