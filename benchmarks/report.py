@@ -76,10 +76,9 @@ def controller_flops(controller: str, cfg=None, flops=_flops) -> dict:
     # one minibatch: the epoch and minibatch loops run once each on mb transitions
     mb_cfg = cfg.replace(num_steps=mb // cfg.num_envs, update_epochs=1, num_minibatches=1)
     c_mb = c._replace(config=mb_cfg)
-    keys = jax.random.split(jax.random.key(2), mb_cfg.num_steps)
 
     def flat_rollout(r):
-        return flat_data(rollout(c_mb, keys)(r)[1])
+        return flat_data(rollout(c_mb)(r)[1])
 
     minibatch = flops(
         lambda r, d: T.sgd_epochs(

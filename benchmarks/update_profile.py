@@ -41,8 +41,14 @@ def timed(fn, *args):
     return compile_s, best
 
 
-def rollout(c, keys):
-    """The rollout scan of ``len(keys)`` environment steps of every platoon."""
+def step_keys(cfg):
+    """The keys of the ``num_steps`` steps every timed piece scans over."""
+    return jax.random.split(jax.random.key(1), cfg.num_steps)
+
+
+def rollout(c):
+    """The rollout scan of ``num_steps`` environment steps of every platoon."""
+    keys = step_keys(c.config)
     return lambda r: jax.lax.scan(lambda r, k: T.env_step(c, r, k, r.env_params), r, keys)
 
 
@@ -62,7 +68,7 @@ def pieces(cfg, runner, data) -> list:
     c_exact = c._replace(safe_action=safety.make_safe_action("exact"))
     no_si = c.estimator._replace(observe=lambda key, state, x, y, mask: (state, None))
     c_no_si = c._replace(estimator=no_si)
-    keys = jax.random.split(jax.random.key(1), cfg.num_steps)
+    keys = step_keys(cfg)
 
     def si_steps(r):
         st = r.env_state
@@ -83,9 +89,9 @@ def pieces(cfg, runner, data) -> list:
 
     n_mb = cfg.update_epochs * cfg.num_minibatches
     return [
-        (f"rollout, {T_} steps", rollout(c, keys), (runner,)),
-        ("rollout without the SI step", rollout(c_no_si, keys), (runner,)),
-        ("rollout with the exact QP", rollout(c_exact, keys), (runner,)),
+        (f"rollout, {T_} steps", rollout(c), (runner,)),
+        ("rollout without the SI step", rollout(c_no_si), (runner,)),
+        ("rollout with the exact QP", rollout(c_exact), (runner,)),
         (f"SI step alone, {T_} Adam steps", si_steps, (runner,)),
         (f"minibatch epochs, {n_mb} steps", epochs(c), (runner, data)),
         ("minibatch epochs with the exact QP", epochs(c_exact), (runner, data)),
@@ -101,8 +107,7 @@ def main():
     cfg = PRESETS[args.preset].replace(controller="safe_rl_si", qp_method=args.qp)
     c = T.components(cfg)
     runner = jax.jit(partial(T.init_runner, c))(jax.random.key(0))
-    keys = jax.random.split(jax.random.key(1), cfg.num_steps)
-    _, traj = jax.jit(rollout(c, keys))(runner)
+    _, traj = jax.jit(rollout(c))(runner)
     T_, B = cfg.num_steps, cfg.num_envs
     rows = []
     for name, fn, fn_args in pieces(cfg, runner, flat_data(traj)):

@@ -21,8 +21,7 @@ TINY = TrainConfig(num_envs=4, num_steps=8, total_timesteps=64, update_epochs=1,
 def test_update_profile_pieces_trace():
     c = T.components(TINY)
     runner = jax.eval_shape(lambda k: T.init_runner(c, k), jax.random.key(0))
-    keys = jax.random.split(jax.random.key(1), TINY.num_steps)
-    traj = jax.eval_shape(update_profile.rollout(c, keys), runner)[1]
+    traj = jax.eval_shape(update_profile.rollout(c), runner)[1]
     data = jax.eval_shape(update_profile.flat_data, traj)
     pieces = update_profile.pieces(TINY, runner, data)
     assert len(pieces) == 7
