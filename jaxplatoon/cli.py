@@ -18,7 +18,9 @@ import os
 import sys
 from pathlib import Path
 
+from jaxplatoon.config import REWARD_PRESETS
 from jaxplatoon.controllers import BUILTIN, LEARNING_CONTROLLERS
+from jaxplatoon.ppo.config import COUPLINGS
 from jaxplatoon.safety import FILTER_METHODS
 from jaxplatoon.si import ESTIMATORS
 
@@ -36,6 +38,8 @@ _OVERRIDES = {
     "updates_per_chunk": "updates_per_chunk",
     "nominal_alphas": "nominal_alphas",
     "slack_weight": "slack_weight",
+    "coupling": "coupling",
+    "correction_weight": "correction_weight",
 }
 
 
@@ -101,6 +105,26 @@ def _add_config_options(t) -> None:
         type=float,
         help="penalty b_j on the follower slacks in the safety layer's QP (paper: 1)",
     )
+    t.add_argument(
+        "--coupling",
+        choices=COUPLINGS,
+        help="how PPO is coupled to the safety layer: consistent (the sample and its "
+        "log-prob, ratio 1), authors (their code: the executed action with the sample's "
+        "log-prob, biased), mean_penalty (consistent plus correction_weight E[(mu_s - mu)^2] "
+        "in the loss), reward_penalty (consistent, correction_weight (u - a)^2 off the "
+        "reward)",
+    )
+    t.add_argument(
+        "--correction-weight",
+        type=float,
+        help="the weight lambda of the mean_penalty and reward_penalty couplings",
+    )
+    t.add_argument(
+        "--reward",
+        choices=tuple(REWARD_PRESETS),
+        help="reward shaping: paper (spec section 3) or authors (follower TTC terms 0.5 and "
+        "0.1, stability over the CAV and HDV 3, no collision penalty, no termination)",
+    )
     t.add_argument("--updates-per-chunk", type=int, help="updates between checkpoints")
 
 
@@ -161,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=V1,V2,...",
         help="values of one hyperparameter (repeat for more); NAME is one of "
         "lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_cbf, init_k_feas, tau, "
-        "slack_weight",
+        "slack_weight, correction_weight, coupling (names, e.g. "
+        "coupling=consistent,authors,mean_penalty)",
     )
     w.add_argument("--seeds", type=int, default=1, help="seeds per grid point (default 1)")
     w.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
@@ -254,8 +279,13 @@ def _config(args):
             value = getattr(args, opt)
             changes[fld] = tuple(value) if isinstance(value, list) else value
     cfg = PRESETS[args.preset]
+    platoon = cfg.platoon
     if args.heterogeneous:
-        changes["platoon"] = cfg.platoon.replace(heterogeneous=True)
+        platoon = platoon.replace(heterogeneous=True)
+    if args.reward is not None:
+        platoon = platoon.replace(reward=REWARD_PRESETS[args.reward])
+    if platoon != cfg.platoon:
+        changes["platoon"] = platoon
     return cfg.replace(**changes)
 
 
@@ -304,15 +334,18 @@ def _train(args) -> int:
 
 
 def _parse_grid(items) -> tuple:
+    from jaxplatoon.ppo.sweep import CATEGORICAL
+
     grid = []
     for item in items:
         name, sep, values = item.partition("=")
+        kind = "names" if name in CATEGORICAL else "numbers"
         try:
-            parsed = tuple(float(v) for v in values.split(","))
+            parsed = tuple((str if name in CATEGORICAL else float)(v) for v in values.split(","))
         except ValueError:
             parsed = ()
-        if not sep or not name or not parsed:
-            raise ValueError(f"--grid {item!r}: expected NAME=V1,V2,... with numbers")
+        if not sep or not name or not parsed or not all(parsed):
+            raise ValueError(f"--grid {item!r}: expected NAME=V1,V2,... with {kind}")
         grid.append((name, parsed))
     return tuple(grid)
 

@@ -102,6 +102,11 @@ class RewardConfig:
     ttc_floor: float = 0.01  # s; TTC is floored here so log(TTC/4) >= log(0.0025)
     follower_ttc_weights: tuple[float, ...] = ()  # e.g. (0.5, 0.1) as in the authors' code
     collision_penalty: float = 100.0  # subtracted on the terminal (collision) step
+    # how many followers (nearest first) the stability term counts: None = all of them (the
+    # paper's sum over j > c); the authors' code counts the CAV and HDV 3 only, i.e. 1
+    stability_followers: int | None = field(default=None, metadata={"optional": True})
+    # a collision ends the episode (``terminated``); the authors' code runs on to 400 steps
+    terminate_on_collision: bool = field(default=True, metadata={"optional": True})
 
     def __post_init__(self):
         _finite(self)
@@ -116,6 +121,34 @@ class RewardConfig:
             "follower_ttc_weights",
             "non-negative",
         )
+        k = self.stability_followers
+        ok = k is None or (isinstance(k, int) and not isinstance(k, bool) and k >= 0)
+        require(ok, self, "stability_followers", "None (all followers) or an integer >= 0")
+        require(
+            isinstance(self.terminate_on_collision, bool),
+            self,
+            "terminate_on_collision",
+            "True or False",
+        )
+
+    def replace(self, **changes) -> RewardConfig:
+        """A copy with ``changes`` applied (and validated)."""
+        return dataclasses.replace(self, **changes)
+
+
+REWARD_PRESETS = {
+    # spec section 3: every follower in the stability term, the CAV's TTC only, a terminal
+    # collision penalty of 100 and a collision ends the episode
+    "paper": RewardConfig(),
+    # the authors' platoon_env.py: follower TTC terms weighted 0.5 (HDV 3) and 0.1 (HDV 4),
+    # stability over the CAV and HDV 3 only, no collision penalty and no termination
+    "authors": RewardConfig(
+        follower_ttc_weights=(0.5, 0.1),
+        stability_followers=1,
+        collision_penalty=0.0,
+        terminate_on_collision=False,
+    ),
+}
 
 
 @dataclass(frozen=True)
@@ -199,10 +232,11 @@ def config_from_dict(cls, data, where: str = "config"):
 
     Nested dataclasses are rebuilt from their dicts and lists become tuples; every class
     validates itself as it is built. A field whose metadata says ``optional`` (one added
-    after files were written) may be missing and takes its default. Any other missing key,
-    an unknown key, a value of the wrong kind
-    or an invalid value raises a ``ValueError`` naming ``where`` (e.g. the file) and the
-    field, e.g. ``runs/x/config.json: TrainConfig.platoon.n: missing``.
+    after files were written) may be missing and takes its default, or its metadata's
+    ``missing`` value where the default has changed since (what such files meant). Any
+    other missing key, an unknown key, a value of the wrong kind or an invalid value
+    raises a ``ValueError`` naming ``where`` (e.g. the file) and the field, e.g.
+    ``runs/x/config.json: TrainConfig.platoon.n: missing``.
     """
     import typing
 
@@ -218,7 +252,11 @@ def config_from_dict(cls, data, where: str = "config"):
         missing = sorted(names - set(data) - optional)
         if missing:
             raise ValueError(f"{where}: {path}.{missing[0]}: missing")
-        values = {}
+        values = {  # an optional field missing from an old file: the value it meant then
+            f.name: f.metadata["missing"]
+            for f in dataclasses.fields(cls)
+            if "missing" in f.metadata and f.name not in data
+        }
         for name in names & set(data):
             value, kind = data[name], hints[name]
             if dataclasses.is_dataclass(kind):

@@ -27,12 +27,13 @@ class RewardParams:
     w_stability: jax.Array
     w_efficiency: jax.Array
     w_safety: jax.Array
-    kappa: jax.Array
+    kappa: jax.Array  # (n_f,) weight of each follower's speed deviation (0: not counted)
     headway_threshold: jax.Array
     ttc_threshold: jax.Array
     ttc_floor: jax.Array
     collision_penalty: jax.Array
     follower_ttc_weights: tuple = struct.field(pytree_node=False, default=())
+    terminate_on_collision: bool = struct.field(pytree_node=False, default=True)
 
 
 @struct.dataclass
@@ -79,21 +80,19 @@ def make_params(
     n = config.n
     cf = driver_params(config, key)
     r = config.reward
+    n_f = n - 1 - config.cav
+    counted = n_f if r.stability_followers is None else min(r.stability_followers, n_f)
     reward = RewardParams(
-        *(
-            _f32(getattr(r, f))
-            for f in (
-                "w_stability",
-                "w_efficiency",
-                "w_safety",
-                "kappa",
-                "headway_threshold",
-                "ttc_threshold",
-                "ttc_floor",
-                "collision_penalty",
-            )
-        ),
+        w_stability=_f32(r.w_stability),
+        w_efficiency=_f32(r.w_efficiency),
+        w_safety=_f32(r.w_safety),
+        kappa=_f32([r.kappa if j < counted else 0.0 for j in range(n_f)]),
+        headway_threshold=_f32(r.headway_threshold),
+        ttc_threshold=_f32(r.ttc_threshold),
+        ttc_floor=_f32(r.ttc_floor),
+        collision_penalty=_f32(r.collision_penalty),
         follower_ttc_weights=tuple(float(w) for w in r.follower_ttc_weights),
+        terminate_on_collision=bool(r.terminate_on_collision),
     )
     return EnvParams(
         dt=_f32(config.dt),
@@ -170,8 +169,8 @@ def reward_terms(state: EnvState, params: EnvParams) -> dict:
     """The weighted reward terms of spec section 3 evaluated at ``state`` (no collision term)."""
     rp = params.reward
     s, v, c = state.s, state.v, params.cav
-    follower_dev = jnp.sum((v[c + 1 :] - v[c - 1]) ** 2)
-    stability = -((v[c] - v[c - 1]) ** 2) - rp.kappa * follower_dev
+    follower_dev = jnp.sum(rp.kappa * (v[c + 1 :] - v[c - 1]) ** 2)
+    stability = -((v[c] - v[c - 1]) ** 2) - follower_dev
     efficiency = jnp.where(s[c] >= rp.headway_threshold * v[c], -1.0, 0.0)
     safety = _ttc_reward(s[c], v[c - 1], v[c], rp)
     for k, w in enumerate(rp.follower_ttc_weights):
@@ -224,15 +223,20 @@ def true_accelerations(state: EnvState, params: EnvParams) -> jax.Array:
 
 
 def step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
-    """One step without auto-reset. ``info`` holds the reward terms and the accelerations."""
+    """One step without auto-reset. ``info`` holds the reward terms, the accelerations and
+    ``collided`` (any spacing <= 0; ``terminated`` too unless the reward config says
+    ``terminate_on_collision=False``)."""
     next_state, a = transition(state, action, head_acceleration(key, params), params)
     s = next_state.s
     terms = reward_terms(next_state, params)
-    terminated = jnp.any(s[1:] <= 0.0)
+    collided = jnp.any(s[1:] <= 0.0)
+    # with RewardConfig.terminate_on_collision=False (the authors' protocol) the episode runs
+    # on to the time limit after a collision; ``info["collided"]`` still reports it
+    terminated = collided if params.reward.terminate_on_collision else jnp.bool_(False)
     truncated = (next_state.t >= params.episode_steps) & ~terminated
-    collision = jnp.where(terminated, -params.reward.collision_penalty, 0.0)
+    collision = jnp.where(collided, -params.reward.collision_penalty, 0.0)
     reward = terms["stability"] + terms["efficiency"] + terms["safety"] + collision
-    info = dict(terms, collision=collision, accel=a, u=a[params.cav])
+    info = dict(terms, collision=collision, collided=collided, accel=a, u=a[params.cav])
     return observation(next_state, params), next_state, reward, terminated, truncated, info
 
 

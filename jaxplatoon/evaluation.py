@@ -15,6 +15,7 @@ from jaxplatoon import env
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.io import markdown_table
 from jaxplatoon.rollout import simulate
+from jaxplatoon.safety import row_names
 from jaxplatoon.scenarios import Disturbance, brake_ahead, surge_behind
 
 
@@ -57,6 +58,14 @@ def evaluate_controllers(
             "mean_headway": float(m["mean_headway"].mean()),
             "string_stability": float(m["string_stability"].mean()),
         }
+        if "mean_abs_u_safe" in m:  # how far the safety layer moved the controller
+            res["training scenario"]["mean_abs_u_safe"] = float(m["mean_abs_u_safe"].mean())
+        if "active" in m:  # the share of steps each QP row binds
+            names = row_names(platoon.n, platoon.cav)
+            share = m["active"].mean(axis=0)
+            res["training scenario"]["active"] = {
+                n: round(float(share[i]), 4) for i, n in enumerate(names)
+            }
         m = jax.tree.map(lambda x: x[B:], both)
         for i, sname in enumerate(scenarios):
             res[sname] = {
@@ -72,6 +81,11 @@ def evaluate_controllers(
 
 def eval_markdown(ev: dict) -> str:
     """The evaluation as markdown: one table for the training scenario, one per scenario."""
+
+    def active(r):
+        a = r.get("active")
+        return ", ".join(f"{k} {100 * v:.1f}" for k, v in a.items()) if a else "-"
+
     train_rows = [
         [
             name,
@@ -79,6 +93,8 @@ def eval_markdown(ev: dict) -> str:
             f"{r['collision_rate']:.3f}",
             f"{r['mean_headway']:.2f}",
             f"{r['string_stability']:.3f}",
+            f"{r['mean_abs_u_safe']:.3f}" if "mean_abs_u_safe" in r else "-",
+            active(r),
         ]
         for name, res in ev.items()
         for r in [res["training scenario"]]
@@ -95,6 +111,8 @@ def eval_markdown(ev: dict) -> str:
                 "collision rate",
                 "mean CAV headway (s)",
                 "string-stability ratio",
+                "mean |u - mu| (m/s^2)",
+                "rows active (% of steps)",
             ],
             train_rows,
         ),

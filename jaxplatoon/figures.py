@@ -194,3 +194,45 @@ def reproduction_figures(out, *, curves, si, cases, regions, rc) -> list[str]:
         fig.tight_layout()
         save(fig, f"states_{case}.png")
     return names
+
+
+def ablation_figure(doc: dict, path) -> None:
+    """The coupling ablation (:mod:`jaxplatoon.ablation`): per variant, the training-scenario
+    return against the layer's mean correction |u - mu| (mean and 95 % interval over
+    seeds), filled where S2 is safe in both cases in at least the required share of seeds,
+    with PPO's return per reward as horizontal lines."""
+    from jaxplatoon.analysis import mean_ci
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    markers = {"consistent": "o", "authors": "s", "mean_penalty": "^", "reward_penalty": "D"}
+    colors = {}
+    for r in doc["variants"].values():
+        v = r["variant"]
+        x, xh = mean_ci(r["correction"])
+        y, yh = mean_ci(r["return"])
+        key = f"{v['controller']} / {v['reward']} reward"
+        color = colors.setdefault(key, f"C{len(colors)}")
+        safe = r["verdict"]["S2 safe (both cases)"]
+        ax.errorbar(x, y, xerr=np.nan_to_num(xh), yerr=np.nan_to_num(yh), color=color, alpha=0.5)
+        ax.scatter(
+            [x], [y], marker=markers[v["coupling"]], s=60, edgecolors=color, linewidths=1.5,
+            facecolors=color if safe else "white", zorder=3,
+        )  # fmt: skip
+        w = v.get("weight")
+        if w is not None:
+            ax.annotate(f"{w:g}", (x, y), textcoords="offset points", xytext=(5, 4), fontsize=7)
+    for i, (name, p) in enumerate(doc["ppo"].items()):
+        ax.axhline(np.mean(p["return"]), color="gray", ls=("--", ":")[i % 2], lw=1, label=name)
+    for key, color in colors.items():
+        ax.plot([], [], color=color, label=key)
+    for c, m in markers.items():
+        ax.scatter([], [], marker=m, color="k", facecolors="white", label=c)
+    ax.set_xscale("symlog", linthresh=0.1)
+    ax.set_xlabel("mean |u - mu| on the training scenario (m/s^2)")
+    ax.set_ylabel("return on the training scenario")
+    ax.set_title("Coupling ablation (filled: S2 safe in both cases)")
+    ax.legend(fontsize=7, loc="lower left")
+    ax.grid(alpha=0.3)
+    _save(fig, path)
+    plt.close(fig)

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxplatoon import analysis, env
+from jaxplatoon import ablation, analysis, env
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
 from jaxplatoon.io import atomic_write_bytes, atomic_write_text, machine, markdown_table
@@ -37,17 +37,12 @@ from jaxplatoon.ppo.config import PRESETS, TrainConfig
 from jaxplatoon.ppo.train import make_chunk, make_trainer, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
-from jaxplatoon.scenarios import brake_ahead, surge_behind
+from jaxplatoon.scenarios import brake_ahead
 
 TRAINED = ("ppo", "safe_rl", "safe_rl_si")
 CONTROLLERS = ("car_following", *TRAINED)
-CASES = {
-    "S1_hdv1_brakes": brake_ahead(vehicle=1, decel=4.0),
-    "S1_head_brakes": brake_ahead(vehicle=0, decel=4.0),
-    "S2_hdv3_surges": surge_behind(vehicle=3, accel=1.0),
-    "S2_hdv4_surges": surge_behind(vehicle=4, accel=1.0),
-}
-REGIONS = {"S1": (1, -1.0), "S2": (3, 1.0)}  # (vehicle, sign): HDV 1 brakes, HDV 3 surges
+CASES = analysis.CASES
+REGIONS = analysis.REGIONS
 POPULATIONS = {
     "identical OVM": PlatoonConfig(),
     "heterogeneous OVM": PlatoonConfig(heterogeneous=True),
@@ -69,6 +64,7 @@ class ReproduceConfig:
     stats_episodes_per_seed: int = 200  # x seeds >= 1,000 episodes per controller
     si_steps: int = 4000
     si_platoons: int = 32
+    ablation: tuple = ablation.VARIANTS  # the coupling ablation's variants (() skips it)
     smoke: bool = False
 
 
@@ -91,6 +87,7 @@ SMOKE = ReproduceConfig(
     stats_episodes_per_seed=4,
     si_steps=30,
     si_platoons=2,
+    ablation=ablation.SMOKE_VARIANTS,
     smoke=True,
 )
 
@@ -539,6 +536,74 @@ def claims(metrics: dict) -> list[dict]:
     return rows
 
 
+def _member_mesh(members: int):
+    """A member mesh over every device when there are several and ``members`` splits
+    evenly over them, else None (one device)."""
+    n = jax.device_count()
+    if n < 2 or members % n:
+        return None
+    from jaxplatoon.ppo.sharding import member_mesh
+
+    return member_mesh()
+
+
+def ablation_section(metrics: dict) -> list[str]:
+    """The report's coupling-ablation section (empty without an ablation)."""
+    doc = metrics.get("ablation")
+    if doc is None:
+        return []
+    train = metrics["config"]["train"]
+    default = ablation.Variant(
+        "safe_rl_si",
+        _reward_name(train["platoon"]["reward"]),
+        train.get("coupling", "consistent"),
+        train.get("correction_weight") if train.get("coupling", "").endswith("penalty") else None,
+    ).name
+    chosen = doc["chosen"]
+    c = doc["criteria"]
+    g = doc["grid"]
+    lines = [
+        "## Coupling ablation",
+        "",
+        "How PPO is coupled to the safety layer (`TrainConfig.coupling`) and with which reward "
+        f"(`--reward`): every variant trained with the paper preset on {doc['seeds']} seeds "
+        "(seeds 0.. of `train --seed`), PPO with the same reward on the same seeds as its "
+        "baseline. Return, |u - mu| (the layer's correction of the actor's mean) and row "
+        "activity on the training scenario (64 platoons, the deterministic policy); mu_eq the "
+        "actor's raw mean at equilibrium; k_j the trained follower gains; case studies as "
+        "above; the region gains over the PPO seed of the same reward on a "
+        f"{len(g['magnitudes'])} x {len(g['durations'])} grid (0-6 m/s^2 x 0-8 s in steps "
+        "of 0.5).",
+        "",
+        f"The default is chosen by: S2 safe in both cases in >= {c['s2_safe_share']:.0%} of "
+        f"seeds, S1 safe, S1 region >= +{c['s1_region_gain_percent']:g} %, S2 duration >= "
+        f"+{c['s2_duration_gain_s']:g} s, a return within {c['return_within']:.0%} of PPO's, "
+        f"and a mean |u - mu| <= {c['max_correction']:g} m/s^2.",
+        "",
+        ablation.table(doc),
+        "",
+        f"The criteria recommend: **{chosen}**. This report's `safe_rl_si` and `safe_rl` "
+        f"were trained with: **{default}**"
+        + (" (the same)." if chosen == default else " (not the recommended variant)."),
+        "",
+        "![coupling ablation](figures/ablation.png)",
+        "",
+    ]
+    return lines
+
+
+def _reward_name(reward: dict) -> str:
+    from jaxplatoon.config import REWARD_PRESETS, config_to_dict
+
+    def plain(d):  # as JSON has it (tuples become lists)
+        return json.loads(json.dumps(d))
+
+    for name, preset in REWARD_PRESETS.items():
+        if plain(config_to_dict(preset)) == plain({**config_to_dict(preset), **reward}):
+            return name
+    return "custom"
+
+
 def _train_wall_sentence(walls) -> str:
     if not walls:
         return ""
@@ -566,6 +631,7 @@ def write_report(metrics: dict, out) -> str:
         "",
         markdown_table(["claim", "paper", "ours", "holds", "note"], rows),
         "",
+        *ablation_section(metrics),
         "## Figures",
         "",
         *[f"- `{name}`" for name in metrics.get("figures", [])],
@@ -607,13 +673,34 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
         trained[name] = (runner, metrics, cfg)
     stages["train"] = time.perf_counter() - t
 
+    ablation_doc = None
+    if rc.ablation:
+        t = time.perf_counter()
+        report(f"[ablation] couplings x rewards: {len(rc.ablation)} variants, {rc.seeds} seeds")
+        budget = ablation.Budget(
+            train_platoons=64 if not rc.smoke else 4,
+            steps=rc.region_steps,
+            magnitudes=ablation.ABLATION_MAGNITUDES if not rc.smoke else rc.magnitudes,
+            durations=ablation.ABLATION_DURATIONS if not rc.smoke else rc.durations,
+        )
+        ablation_doc = ablation.run(
+            rc.train, rc.ablation, rc.seeds, out / "runs" / "ablation", report, _member_mesh,
+            budget,
+        )  # fmt: skip
+        stages["ablation"] = time.perf_counter() - t
+
     t = time.perf_counter()
     report("[2/3] analyses: case studies, safety regions, statistics, SI against RLS")
     policies = {"car_following": (None, None)}
     policies.update({n: (r, c) for n, (r, _, c) in trained.items()})
     cases = _case_studies(policies, rc)
     runner_sr, _, cfg_sr = trained["safe_rl"]
-    alt = {"safe_rl_nominal_333": (runner_sr, cfg_sr.replace(nominal_alphas=(3.0, 3.0, 3.0)))}
+    runner_si, _, cfg_si = trained["safe_rl_si"]
+    nominal_333 = {"estimator": "nominal", "nominal_alphas": (3.0, 3.0, 3.0)}
+    alt = {  # "without SI" the authors' way too: the SI-trained actor, the nominal model
+        "safe_rl_nominal_333": (runner_sr, cfg_sr.replace(**nominal_333)),
+        "safe_rl_si_nominal_333": (runner_si, cfg_si.replace(**nominal_333)),
+    }
     cases.update(_case_studies(alt, rc))
     regions = _regions(policies, rc)
     stats = _statistics(policies, rc)
@@ -627,6 +714,9 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
     names = figures.reproduction_figures(
         fig_dir, curves=curves, si=si_cmp, cases=cases, regions=regions, rc=rc
     )
+    if ablation_doc is not None:
+        figures.ablation_figure(ablation_doc, fig_dir / "ablation.png")
+        names.append("ablation.png")
     metrics = {
         # how long each training run used here took when it was trained (None: unrecorded)
         "train_wall_s": {n: m.get("wall_s") for n, (_, m, _) in trained.items()},
@@ -646,6 +736,8 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
         "statistics": stats,
         "figures": [f"figures/{n}" for n in names],
     }
+    if ablation_doc is not None:
+        metrics["ablation"] = ablation_doc
     stages["figures"] = time.perf_counter() - t
     metrics["stages"] = stages
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))

@@ -39,7 +39,9 @@ def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
     - ``string_stability``: head-to-tail ratio of velocity-deviation energy,
       ``sum_t (v_last - v*)^2`` over the largest ``sum_t (v_i - v*)^2`` among the vehicles
       ahead of the CAV (the head, or the preceding HDV when it carries the disturbance);
-    - ``infeasible`` and ``mean_abs_u_safe`` when the controller reports them.
+    - ``infeasible`` and ``mean_abs_u_safe`` when the controller reports them, and
+      ``active`` (the share of steps each QP row binds, (rows,)) when it reports
+      ``active`` rows (:func:`jaxplatoon.ppo.trained_policy` does).
     """
     c, tau = params.cav, params.tau
     s, v = traj.s[1:], traj.v[1:]
@@ -63,6 +65,8 @@ def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
         out["infeasible"] = jnp.sum(traj.extras["infeasible"])
     if "u_safe" in traj.extras:
         out["mean_abs_u_safe"] = jnp.mean(jnp.abs(traj.extras["u_safe"]))
+    if "active" in traj.extras:  # (T, rows): the share of steps each QP row binds
+        out["active"] = jnp.mean(traj.extras["active"].astype(jnp.float32), axis=0)
     return out
 
 

@@ -148,10 +148,33 @@ def init_theta(n_followers: int, dt=0.1, k_cbf=1.0, k_feas=10.0) -> cbf.CBFParam
     return cbf.init_cbf_params(n_followers, dt, k_cbf, k_feas)
 
 
-def gain_summary(theta_cbf: cbf.CBFParams, dt) -> dict:
-    """The CAV and feasibility gains theta_cbf stands for, as scalars to log."""
+def gain_summary(theta_cbf: cbf.CBFParams, dt, cav: int | None = None) -> dict:
+    """Every gain theta_cbf stands for, as scalars to log: ``k_cav``, ``k_feas`` and, when
+    the CAV's index ``cav`` is given, each follower's ``k_<vehicle>`` (e.g. ``k_3``)."""
     k = cbf.gains(theta_cbf, dt)
-    return {"k_cav": k.k_cav, "k_feas": k.k_feas}
+    out = {"k_cav": k.k_cav, "k_feas": k.k_feas}
+    if cav is not None:
+        for i in range(k.k_followers.shape[-1]):
+            out[f"k_{cav + 1 + i}"] = k.k_followers[..., i]
+    return out
+
+
+ACTIVE_TOL = 1e-3  # a row counts as active when its margin h - G w is at most this
+
+
+def row_names(n: int, cav: int) -> tuple[str, ...]:
+    """Names of the QP's rows in :attr:`SafetyInfo.margins` order: ``cav`` (the CAV CBF),
+    ``follower_<j>`` for each follower j, ``feasibility``, ``upper`` and ``lower`` (the
+    actuator bounds)."""
+    return ("cav", *(f"follower_{j}" for j in range(cav + 1, n)), "feasibility", "upper", "lower")
+
+
+def active_rows(info: SafetyInfo, tol: float = ACTIVE_TOL) -> jax.Array:
+    """Which rows bind at the filter's solution, (..., n_f + 4) bool in :func:`row_names`
+    order: margin ``h - G w <= tol``. A follower row with a positive slack binds (the
+    slack absorbs its violation). :func:`no_safety_layer` reports only its actuator rows
+    (where it clipped)."""
+    return info.margins <= tol
 
 
 def safe_action(theta_cbf: cbf.CBFParams, u, state, f_hat, params, method: str = "ipm", **options):
@@ -174,12 +197,14 @@ def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None, slack_weigh
     u_exec = jnp.clip(u, params.a_min, params.a_max)
     nf = params.n - 1 - params.cav
     h_cav, h_f = cbf.cbf_values(state.s, state.v, params.cav, params.tau)
+    # no CBF or feasibility rows; the actuator rows' margins are how far u lies inside
+    box = jnp.stack([params.a_max - u, u - params.a_min]).astype(u.dtype)
     info = SafetyInfo(
         u_safe=u_exec - u,
         slack=jnp.zeros((nf,), u.dtype),
         h_cav=h_cav,
         h_followers=h_f,
-        margins=jnp.zeros((nf + 4,), u.dtype),
+        margins=jnp.concatenate([jnp.full((nf + 2,), jnp.inf, u.dtype), box]),
         infeasible=jnp.bool_(False),
         converged=jnp.bool_(True),
         iterations=jnp.int32(0),

@@ -34,6 +34,8 @@ GRID = (
     ("init_k_cbf", (2.0,)),
     ("init_k_feas", (5.0,)),
     ("slack_weight", (3.0,)),
+    ("coupling", ("mean_penalty",)),  # a name: its numbers are traced like the rest
+    ("correction_weight", (2.0,)),
 )
 QUIET = {"report": lambda s: None}
 

@@ -13,6 +13,18 @@ from jaxplatoon.si.learned import LearnedSIConfig
 
 DEFAULT_ESTIMATOR = {"ppo": "nominal", "safe_rl": "nominal", "safe_rl_si": "learned"}
 
+# How PPO is coupled to the safety layer (see jaxplatoon.ppo.train for each one's update):
+# - "consistent": store the sample a ~ N(mu_s, sigma) and its log-prob; the update scores
+#   the same a (ratio exactly 1 before the first step). The paper's estimator.
+# - "authors": the authors' code: the sample clipped to the actuator box, its log-prob, but
+#   the executed post-QP action QP(a) stored. Biased (the ratio is not 1 wherever the QP
+#   moved the sample); PPO's clipping then pushes the mean out of the layer's active set.
+# - "mean_penalty": consistent, plus correction_weight * E[(mu_s - mu)^2] in the actor's
+#   loss, differentiated through the layer (the mean is pulled out of the active set).
+# - "reward_penalty": consistent, with correction_weight * (u - a)^2 subtracted from the
+#   learning reward (the layer's correction of the executed sample costs return).
+COUPLINGS = ("consistent", "authors", "mean_penalty", "reward_penalty")
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -40,6 +52,12 @@ class TrainConfig:
     init_k_feas: float = field(default=10.0, metadata={"optional": True})
     # the penalty b_j on the follower slacks of the safety layer's QP (paper: 1)
     slack_weight: float = field(default=1.0, metadata={"optional": True})
+    # the policy-QP coupling (one of COUPLINGS) and the weight of its penalty
+    # (files written before the field existed were trained with "consistent")
+    coupling: str = field(
+        default="consistent", metadata={"optional": True, "missing": "consistent"}
+    )
+    correction_weight: float = field(default=1.0, metadata={"optional": True})
     qp_method: str = "ipm"
     estimator: str = ""  # "" = the controller's default (nominal / learned)
     learned_si: LearnedSIConfig = field(default_factory=LearnedSIConfig)
@@ -90,6 +108,8 @@ class TrainConfig:
         )
         need(self.init_k_feas > 0, "init_k_feas", "> 0")
         need(self.slack_weight > 0, "slack_weight", "> 0")
+        need(self.coupling in COUPLINGS, "coupling", f"one of {COUPLINGS}")
+        need(self.correction_weight >= 0, "correction_weight", ">= 0")
         shared_learned = self.estimator_kind == "learned" and not self.platoon.heterogeneous
         need(
             not shared_learned or self.num_envs <= self.learned_si.buffer,

@@ -50,9 +50,31 @@ from jaxplatoon.ppo.run import restore_or_init
 from jaxplatoon.ppo.sharding import abstract_on, member_sharding
 from jaxplatoon.ppo.train import Hyper, hyper, make_chunk, make_trainer
 
+# the TrainConfig values a sweep may vary (each becomes Hyper data, see member_hyper);
+# ``coupling`` takes names (COUPLINGS), the others numbers
 SWEEPABLE = (
-    Hyper._fields
-)  # lr, ent_coef, clip_eps, vf_coef, init_log_std, init_k_*, tau, slack_weight
+    "lr",
+    "ent_coef",
+    "clip_eps",
+    "vf_coef",
+    "init_log_std",
+    "init_k_cbf",
+    "init_k_feas",
+    "tau",
+    "slack_weight",
+    "coupling",
+    "correction_weight",
+)
+CATEGORICAL = ("coupling",)
+
+
+def _value(name: str, v):
+    """A grid value: a name for a categorical field, else a float."""
+    return str(v) if name in CATEGORICAL else float(v)
+
+
+def format_value(v) -> str:
+    return v if isinstance(v, str) else f"{v:g}"
 
 
 def member_config(base: TrainConfig, values: dict) -> TrainConfig:
@@ -72,15 +94,26 @@ class Sweep:
     base: TrainConfig
     grid: tuple = ()  # ((name, (value, ...)), ...) in order; members vary the last fastest
     seeds: tuple = (0,)
+    # instead of a grid, an explicit list of points: (((name, value), ...), ...), e.g. the
+    # variants of an ablation that are no product (a coupling with or without a weight)
+    point_list: tuple = ()
 
     def __post_init__(self):
-        grid = tuple((str(n), tuple(float(v) for v in vs)) for n, vs in self.grid)
-        object.__setattr__(self, "grid", grid)
-        object.__setattr__(self, "seeds", tuple(self.seeds))
-        names = [n for n, _ in grid]
-        for n, vs in grid:
+        if self.grid and self.point_list:
+            raise ValueError("a sweep takes a grid or a point list, not both")
+        named = [n for n, _ in self.grid] + [n for p in self.point_list for n, _ in p]
+        for n in named:
             if n not in SWEEPABLE:
                 raise ValueError(f"cannot sweep {n!r}: sweepable are {', '.join(SWEEPABLE)}")
+        grid = tuple((str(n), tuple(_value(n, v) for v in vs)) for n, vs in self.grid)
+        object.__setattr__(self, "grid", grid)
+        object.__setattr__(self, "seeds", tuple(self.seeds))
+        points = tuple(tuple((str(n), _value(n, v)) for n, v in p) for p in self.point_list)
+        object.__setattr__(self, "point_list", points)
+        if len(set(points)) != len(points):
+            raise ValueError("the point list repeats a point")
+        names = [n for n, _ in grid]
+        for n, vs in grid:
             if not vs:
                 raise ValueError(f"the grid gives {n!r} no values")
         if len(set(names)) != len(names):
@@ -95,8 +128,17 @@ class Sweep:
             except ValueError as err:
                 raise ValueError(f"sweep member {values}: {err}") from None
 
+    @property
+    def names(self) -> list[str]:
+        """The swept names, in order (grid order, or first use in the point list)."""
+        if self.point_list:
+            return list(dict.fromkeys(n for p in self.point_list for n, _ in p))
+        return [n for n, _ in self.grid]
+
     def points(self) -> list[dict]:
-        """Every combination of the grid's values."""
+        """Every combination of the grid's values (or the point list)."""
+        if self.point_list:
+            return [dict(p) for p in self.point_list]
         names = [n for n, _ in self.grid]
         return [
             dict(zip(names, p, strict=True)) for p in itertools.product(*dict(self.grid).values())
@@ -110,35 +152,48 @@ class Sweep:
         ]
 
     def to_dict(self) -> dict:
-        return {
+        doc = {
             "base": config_to_dict(self.base),
             "grid": [[n, list(vs)] for n, vs in self.grid],
             "seeds": list(self.seeds),
         }
+        if self.point_list:
+            doc["points"] = [[[n, v] for n, v in p] for p in self.point_list]
+        return doc
 
     @classmethod
     def from_dict(cls, doc, where: str = "sweep") -> Sweep:
-        if not isinstance(doc, dict) or set(doc) != {"base", "grid", "seeds"}:
-            raise ValueError(f"{where}: expected the keys 'base', 'grid' and 'seeds'")
+        keys = {"base", "grid", "seeds"}
+        if not isinstance(doc, dict) or not keys <= set(doc) <= keys | {"points"}:
+            raise ValueError(f"{where}: expected the keys 'base', 'grid', 'seeds' (and 'points')")
         base = config_from_dict(TrainConfig, doc["base"], where=where)
         try:
-            return cls(base, tuple((n, tuple(vs)) for n, vs in doc["grid"]), tuple(doc["seeds"]))
+            points = tuple(tuple((n, v) for n, v in p) for p in doc.get("points", ()))
+            grid = tuple((n, tuple(vs)) for n, vs in doc["grid"])
+            return cls(base, grid, tuple(doc["seeds"]), points)
         except (TypeError, ValueError) as err:
             raise ValueError(f"{where}: {err}") from None
 
 
 def member_hyper(sweep: Sweep) -> tuple[Hyper, Hyper]:
-    """``(hyper, in_axes)``: swept fields as (members,) float32 arrays (axis 0), the rest
-    the base config's own values (axis None, folded into the program as in ``train``)."""
-    base, members = hyper(sweep.base), sweep.members()
-    swept = {n for n, _ in sweep.grid}
+    """``(hyper, in_axes)``: each member's :func:`~jaxplatoon.ppo.train.hyper` of its own
+    config; a field that differs between members as a (members,) float32 array (axis 0),
+    one they share as the base config's own value (axis None, folded into the program as
+    in ``train``). A swept coupling thus becomes its numbers (``store_executed``,
+    ``correction_loss``, ``correction_reward``), and members with different couplings
+    train in one program."""
+    base, names = hyper(sweep.base), sweep.names
+    each = [
+        hyper(member_config(sweep.base, {n: m[n] for n in names if n in m}))
+        for m in sweep.members()
+    ]
     values, axes = {}, {}
-    for name in SWEEPABLE:
-        if name in swept:
-            values[name] = jnp.asarray([m[name] for m in members], jnp.float32)
-            axes[name] = 0
-        else:
+    for name in Hyper._fields:
+        column = [getattr(h, name) for h in each]
+        if all(v == getattr(base, name) for v in column):
             values[name], axes[name] = getattr(base, name), None
+        else:
+            values[name], axes[name] = jnp.asarray(column, jnp.float32), 0
     return Hyper(**values), Hyper(**axes)
 
 
@@ -197,7 +252,7 @@ def summarize(sweep: Sweep, rows: list[dict]) -> list[dict]:
 
 
 def summary_markdown(sweep: Sweep, summary: list[dict], updates: int) -> str:
-    names = [n for n, _ in sweep.grid]
+    names = sweep.names
     window = max(1, updates // 4)
     cols = ["rank", "member", "seed", *names, "return", "collisions", "infeasible"]
     cols += ["min h_c (m)", "collisions (run)"]
@@ -206,7 +261,7 @@ def summary_markdown(sweep: Sweep, summary: list[dict], updates: int) -> str:
             e["rank"],
             e["member"],
             e["seed"],
-            *[f"{e[n]:g}" for n in names],
+            *[format_value(e[n]) if n in e else "" for n in names],
             f"{e['final_return']:.1f}",
             e["final_collisions"],
             e["final_infeasible"],
@@ -241,7 +296,7 @@ def _write_best(sweep: Sweep, runner, rows, entry, run_dir: Path, evaluate: bool
     from jaxplatoon.ppo.run import finish_run
 
     j = entry["member"]
-    cfg = member_config(sweep.base, {n: entry[n] for n, _ in sweep.grid})
+    cfg = member_config(sweep.base, {n: entry[n] for n in sweep.names if n in entry})
     member_rows = [{k: (v[j] if isinstance(v, list) else v) for k, v in r.items()} for r in rows]
     tmp = run_dir / "best.partial"
     shutil.rmtree(tmp, ignore_errors=True)

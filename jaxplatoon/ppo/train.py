@@ -41,8 +41,8 @@ class Transition(NamedTuple):
     s: jax.Array  # (n,) state the QP was built from
     v: jax.Array
     f_hat: jax.Array  # (n,) HDV estimate the QP used
-    action: jax.Array  # sampled a (before the execution filter)
-    logp: jax.Array
+    action: jax.Array  # what the update scores: the sample a (the authors': the executed u)
+    logp: jax.Array  # log N(a; mu_s, sigma) of the sample
     value: jax.Array
     next_value: jax.Array  # V of the pre-reset next observation
     reward: jax.Array  # scaled
@@ -50,9 +50,12 @@ class Transition(NamedTuple):
     terminated: jax.Array
     truncated: jax.Array
     infeasible: jax.Array
-    u_safe: jax.Array
+    u_safe: jax.Array  # the executed pass's correction u - a
     h_cav: jax.Array
     episode_return: jax.Array  # the finished episode's return on done steps, else 0
+    mean_correction: jax.Array  # mu_s - mu, the layer's correction of the actor's mean
+    active: jax.Array  # (n_f + 4,) bool: rows binding in the executed pass (row_names order)
+    collided: jax.Array  # a collision began on this step (terminated or not)
 
 
 class RunnerState(NamedTuple):
@@ -79,6 +82,10 @@ class Hyper(NamedTuple):
     safety layer's follower slack penalty b_j; ``init_log_std`` and the initial CBF gains
     ``init_k_cbf`` (CAV and followers) and ``init_k_feas`` at initialisation; ``tau``, the
     CBFs' time headway, is written into the runner's ``EnvParams`` at initialisation.
+    ``store_executed`` (1 for the ``authors`` coupling, else 0), ``correction_loss`` and
+    ``correction_reward`` (the penalty weights of ``mean_penalty`` and ``reward_penalty``)
+    are :func:`coupling_values` of the config's coupling, so one program can train members
+    with different couplings.
     """
 
     lr: object
@@ -90,11 +97,45 @@ class Hyper(NamedTuple):
     init_k_feas: object
     tau: object
     slack_weight: object
+    store_executed: object
+    correction_loss: object
+    correction_reward: object
+
+
+def coupling_values(coupling: str, weight: float) -> dict:
+    """The coupling as numbers: ``store_executed`` (1.0: the update scores the executed
+    action, the authors' estimator; 0.0: the sample), ``correction_loss`` (the weight of
+    E[(mu_s - mu)^2] in the loss) and ``correction_reward`` (the weight of (u - a)^2
+    subtracted from the learning reward)."""
+    return {
+        "store_executed": 1.0 if coupling == "authors" else 0.0,
+        "correction_loss": float(weight) if coupling == "mean_penalty" else 0.0,
+        "correction_reward": float(weight) if coupling == "reward_penalty" else 0.0,
+    }
+
+
+def _where(flag, x, y):
+    """``x`` where ``flag`` is set, else ``y``: decided at trace time for a Python number
+    (a config's own value), elementwise for a traced one (a sweep's member values)."""
+    if isinstance(flag, int | float):
+        return x if flag else y
+    return jnp.where(flag > 0, x, y)
+
+
+def _weighted(weight, x):
+    """``weight * x``, or nothing at all (0.0) for a Python zero, so the unused penalty
+    of a coupling costs no computation."""
+    if isinstance(weight, int | float) and weight == 0:
+        return 0.0
+    return weight * x
 
 
 def hyper(config: TrainConfig) -> Hyper:
     """The config's own :class:`Hyper` values."""
+    # PPO has no safety layer to couple to: its update is always the consistent one
+    coupling = "consistent" if config.controller == "ppo" else config.coupling
     return Hyper(
+        **coupling_values(coupling, config.correction_weight),
         lr=config.lr,
         ent_coef=config.ent_coef,
         clip_eps=config.clip_eps,
@@ -185,7 +226,13 @@ def policy_mean(agent, obs, s, v, f_hat, env_params, safe_action):
 
 def trained_policy(runner, config: TrainConfig):
     """The trained controller for :func:`jaxplatoon.simulate`: the mean action through the
-    safety layer (for the safe controllers) with the final identification state."""
+    safety layer (for the safe controllers) with the final identification state.
+
+    The layer's HDV model is ``config``'s estimator: evaluating a ``safe_rl_si`` runner
+    with ``config.replace(estimator="nominal", nominal_alphas=(3.0, 3.0, 3.0))`` is the
+    authors' "safe RL without SI" (their SI-trained actor with the nominal model).
+    Its extras hold ``u_safe`` (u - mu), ``infeasible``, ``h_cav`` and ``active`` (the
+    rows binding at the mean, :func:`jaxplatoon.safety.row_names` order)."""
     agent = jax.lax.stop_gradient(runner.agent)
     c = components(config)
     si_state = runner.si_state
@@ -195,9 +242,15 @@ def trained_policy(runner, config: TrainConfig):
     def policy(key, obs, state, env_params):
         del key
         f_hat = c.estimator.predict(si_state, state, env_params)
-        mu, mu_s = policy_mean(agent, obs, state.s, state.v, f_hat, env_params, c.safe_action)
+        mu = Actor().apply(agent["actor"], obs, env_params.a_min, env_params.a_max)
+        mu_s, info_mean = c.safe_action(agent["cbf"], mu, state, f_hat, env_params)
         u, info = c.safe_action(agent["cbf"], mu_s, state, f_hat, env_params)
-        return u, {"infeasible": info.infeasible, "u_safe": u - mu, "h_cav": info.h_cav}
+        return u, {
+            "infeasible": info.infeasible,
+            "u_safe": u - mu,  # the layer's correction of the actor's mean
+            "h_cav": info.h_cav,
+            "active": safety.active_rows(info_mean),  # rows binding at the mean
+        }
 
     return policy
 
@@ -235,13 +288,15 @@ def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
 
 
 def env_step(
-    c: Components, runner: RunnerState, key, env_params=None
+    c: Components, runner: RunnerState, key, env_params=None, h: Hyper | None = None
 ) -> tuple[RunnerState, Transition]:
     """One step of every platoon: act through the layer, step, identify online, store.
 
     ``env_params`` defaults to ``runner.env_params``. :func:`update` passes them in
     explicitly, so the rollout scan holds them as a loop constant rather than as carried
-    state (XLA can then hoist work on them out of the loop).
+    state (XLA can then hoist work on them out of the loop). ``h`` (default: the config's
+    :func:`hyper`) gives the coupling: what is stored for the update and the reward
+    penalty.
     """
     config, B, p_axis = c.config, c.config.num_envs, _platoon_axis(c)
     agent = runner.agent
@@ -250,41 +305,52 @@ def env_step(
     sigma = jnp.exp(agent["log_std"])
     frozen = jax.lax.stop_gradient(agent)
 
+    h = hyper(config) if h is None else h
+
     def act(k, obs, state, ep, models):
         f_hat = c.estimator.predict(models, state, ep)
-        _, mu_s = policy_mean(frozen, obs, state.s, state.v, f_hat, ep, c.safe_action)
+        mu, mu_s = policy_mean(frozen, obs, state.s, state.v, f_hat, ep, c.safe_action)
         a = mu_s + sigma * jax.random.normal(k, ())
+        # the authors' code clips the sample to the actuator box before scoring it
+        a = _where(h.store_executed, jnp.clip(a, ep.a_min, ep.a_max), a)
         logp = distrax.Normal(mu_s, sigma).log_prob(a)
         u, info = c.safe_action(frozen["cbf"], a, state, f_hat, ep)  # executed: a second pass
         value = Critic().apply(agent["critic"], obs)
-        return f_hat, a, logp, u, info.infeasible, u - a, info.h_cav, value
+        stored = _where(h.store_executed, u, a)  # authors: the executed action, a's log-prob
+        active = safety.active_rows(info)
+        return f_hat, stored, logp, u, info.infeasible, u - a, info.h_cav, value, mu_s - mu, active
 
-    f_hat, a, logp, u, infeasible, u_safe, h_c, value = jax.vmap(
+    f_hat, stored, logp, u, infeasible, u_safe, h_c, value, mean_corr, active = jax.vmap(
         act, in_axes=(0, 0, 0, p_axis, c.estimator.platoon_axis)
     )(jax.random.split(k_act, B), runner.obs, runner.env_state, env_params, runner.si_state)
     obs, nxt, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, p_axis))(
         jax.random.split(k_env, B), runner.env_state, u, env_params
     )
     next_value = Critic().apply(agent["critic"], info["final_obs"])
-    # online identification from the observed transition (collisions excluded)
     st0 = runner.env_state
+    was_collided = jnp.any(st0.s[:, 1:] <= 0.0, axis=-1)  # only without termination
+    # online identification from the observed transition (collisions excluded)
     x, y = jax.vmap(
         lambda s, v, acc, ep: si.transitions(s, v, v + ep.dt * acc, ep),
         in_axes=(0, 0, 0, p_axis),
     )(st0.s, st0.v, info["accel"], env_params)
-    si_state, _ = c.estimator.observe(k_si, runner.si_state, x, y, ~term)
+    si_state, _ = c.estimator.observe(
+        k_si, runner.si_state, x, y, ~(info["collided"] | was_collided)
+    )
     ep_return = runner.ep_return + reward
     done = term | trunc
+    # reward_penalty: the layer's correction of the executed sample costs learning reward
+    learn_reward = reward - _weighted(h.correction_reward, u_safe**2)
     tr = Transition(
         obs=runner.obs,
         s=st0.s,
         v=st0.v,
         f_hat=f_hat,
-        action=a,
+        action=stored,
         logp=logp,
         value=value,
         next_value=next_value,
-        reward=reward * config.reward_scale,
+        reward=learn_reward * config.reward_scale,
         raw_reward=reward,
         terminated=term,
         truncated=trunc,
@@ -292,6 +358,9 @@ def env_step(
         u_safe=u_safe,
         h_cav=h_c,
         episode_return=jnp.where(done, ep_return, 0.0),
+        mean_correction=mean_corr,
+        active=active,
+        collided=info["collided"] & ~was_collided,
     )
     runner = runner._replace(
         env_state=nxt, obs=obs, si_state=si_state, ep_return=jnp.where(done, 0.0, ep_return)
@@ -303,13 +372,17 @@ def loss_fn(c: Components, h: Hyper, agent, mb: Transition, adv, targets, env_pa
     """The PPO loss of one minibatch, its mean actions recomputed through the layer."""
 
     def one(obs, s, v, f_hat, ep):
-        return policy_mean(agent, obs, s, v, f_hat, ep, c.safe_action)[1]
+        return policy_mean(agent, obs, s, v, f_hat, ep, c.safe_action)
 
-    mu_s = jax.vmap(one, in_axes=(0, 0, 0, 0, _platoon_axis(c)))(
+    mu, mu_s = jax.vmap(one, in_axes=(0, 0, 0, 0, _platoon_axis(c)))(
         mb.obs, mb.s, mb.v, mb.f_hat, env_params_mb
     )
     value = Critic().apply(agent["critic"], mb.obs)
-    return ppo_loss(mu_s, jnp.exp(agent["log_std"]), value, mb, adv, targets, h)
+    total, aux = ppo_loss(mu_s, jnp.exp(agent["log_std"]), value, mb, adv, targets, h)
+    # mean_penalty: the layer's correction of the mean, differentiated through the QP
+    penalty = jnp.mean((mu_s - mu) ** 2)
+    aux["correction_penalty"] = penalty
+    return total + _weighted(h.correction_loss, penalty), aux
 
 
 def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key):
@@ -352,6 +425,39 @@ def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key)
     return agent, opt_state, aux
 
 
+def mean_at_equilibrium(agent, params) -> jax.Array:
+    """mu_eq: the actor's raw mean (before the layer) at the equilibrium state, where the
+    observation is all zeros. An actor that brakes here leans on the layer."""
+    obs = env.observation(env.equilibrium(params), params)
+    return Actor().apply(agent["actor"], obs, params.a_min, params.a_max)
+
+
+def diagnostics(c: Components, traj: Transition, agent) -> dict:
+    """How much the actor leans on the safety layer, over a (T, B) rollout:
+
+    - ``correction_mean``: mean |mu_s - mu|, the layer's correction of the actor's mean;
+    - ``mean_abs_u_safe``: mean |u - a|, its correction of the executed sample;
+    - ``active_<row>``: the share of steps on which each row binds (:func:`jaxplatoon.
+      safety.row_names`: the CAV CBF, each follower's CBF, feasibility, the actuator
+      bounds);
+    - ``mu_eq``: the actor's raw mean at the equilibrium state;
+    - ``mean_spacing_<j>``: the mean spacing of the CAV and of each follower j;
+    - every CBF gain: ``k_cav``, ``k_<j>`` for each follower, ``k_feas``.
+    """
+    pc = c.config.platoon
+    names = safety.row_names(pc.n, pc.cav)
+    active = jnp.mean(traj.active.astype(jnp.float32), axis=(0, 1))
+    params = env.make_params(pc.replace(heterogeneous=False))
+    return {
+        "correction_mean": jnp.mean(jnp.abs(traj.mean_correction)),
+        "mean_abs_u_safe": jnp.mean(jnp.abs(traj.u_safe)),
+        **{f"active_{n}": active[i] for i, n in enumerate(names)},
+        "mu_eq": mean_at_equilibrium(agent, params),
+        **{f"mean_spacing_{j}": jnp.mean(traj.s[..., j]) for j in range(pc.cav, pc.n)},
+        **safety.gain_summary(agent["cbf"], pc.dt, pc.cav),
+    }
+
+
 def update_metrics(c: Components, runner: RunnerState, traj: Transition, aux, agent) -> dict:
     """The per-update scalars the run logs (returns over the episodes finished in it)."""
     T, B = c.config.num_steps, c.config.num_envs
@@ -363,12 +469,11 @@ def update_metrics(c: Components, runner: RunnerState, traj: Transition, aux, ag
         "episodes": n_done,
         "mean_return": jnp.sum(traj.episode_return) / jnp.maximum(n_done, 1),
         "mean_step_reward": jnp.mean(traj.raw_reward),
-        "collisions": jnp.sum(traj.terminated),
+        "collisions": jnp.sum(traj.collided),
         "infeasible": jnp.sum(traj.infeasible),
         "min_h_cav": jnp.min(traj.h_cav),
-        "mean_abs_u_safe": jnp.mean(jnp.abs(traj.u_safe)),
+        **diagnostics(c, traj, agent),
         "log_std": agent["log_std"],
-        **safety.gain_summary(agent["cbf"], c.config.platoon.dt),
         **{k: v.mean() for k, v in aux.items()},
         "ratio_first_max_dev": aux["ratio_max_dev"][0, 0],
     }
@@ -383,7 +488,7 @@ def update(c: Components, runner: RunnerState, h: Hyper | None = None):
     key, k_roll, k_perm = jax.random.split(runner.key, 3)
     env_params = runner.env_params
     runner, traj = jax.lax.scan(
-        lambda r, k: env_step(c, r, k, env_params), runner, jax.random.split(k_roll, T)
+        lambda r, k: env_step(c, r, k, env_params, h), runner, jax.random.split(k_roll, T)
     )  # traj fields: (T, B, ...)
     adv, targets = gae(traj, c.config.gamma, c.config.gae_lambda)
     data = jax.tree.map(lambda x: x.reshape((T * B, *x.shape[2:])), (traj, adv, targets))
