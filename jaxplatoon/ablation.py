@@ -255,11 +255,12 @@ def run(
     per_group = {}
     for key, (sweep, runner, _) in trained.items():
         members = sweep.members()
+        # the coupling shapes training only: the trained policy of every member is the
+        # group's (its layer, its estimator), so all members are evaluated in one call
+        res = evaluate(runner, sweep.base, budget)
         for point in sweep.points():
             idx = [m["member"] for m in members if all(m.get(n) == v for n, v in point.items())]
-            cfg = sweep.base.replace(**point)
-            res = evaluate(_members(runner, idx), cfg, budget)
-            summ = _summaries(res, names, budget.durations)
+            summ = _summaries(_members(res, idx), names, budget.durations)
             per_group.setdefault(key, []).append((point, summ))
     rows = {}
     for (controller, reward), entries in per_group.items():
@@ -332,20 +333,23 @@ def criteria(row: dict) -> dict:
 SAFETY = ("S2 safe (both cases)", "S1 safe", "S1 region", "S2 duration")
 
 
+def relative_return(row: dict) -> float:
+    """The return relative to PPO's with the same reward on the same seeds:
+    ``(return - ppo) / |ppo|`` (0: PPO's return; -0.15: 15 % below it). Returns of
+    different reward presets are on different scales; this is comparable across them."""
+    ppo = float(np.mean(row["ppo_return"]))
+    return (float(np.mean(row["return"])) - ppo) / abs(ppo)
+
+
 def choose(rows: dict) -> str | None:
     """The variant of ``safe_rl_si`` (the paper's method, which ``make train`` runs) that
     meets the most criteria: safety first (the claims), then the return criterion, then
-    the correction criterion, then the highest return."""
+    the correction criterion, then the highest :func:`relative_return`."""
 
     def score(item):
-        name, row = item
+        _, row = item
         v = row["verdict"]
-        return (
-            sum(v[k] for k in SAFETY),
-            v["return"],
-            v["correction"],
-            float(np.mean(row["return"])),
-        )
+        return (sum(v[k] for k in SAFETY), v["return"], v["correction"], relative_return(row))
 
     cands = [(n, r) for n, r in rows.items() if r["variant"]["controller"] == "safe_rl_si"]
     return max(cands, key=score)[0] if cands else None
@@ -368,7 +372,7 @@ def table(doc: dict) -> str:
             [
                 name,
                 _ci(r["return"]),
-                _ci(r["ppo_return"]),
+                f"{_ci(r['ppo_return'])} ({100 * relative_return(r):+.0f} %)",
                 _ci(r["correction"], 2),
                 _ci(r["mu_eq"], 2),
                 " / ".join(f"{100 * np.mean(r['active'][k]):.1f}" for k in ["cav", *follower_rows]),
@@ -385,8 +389,8 @@ def table(doc: dict) -> str:
     cols = [
         "variant",
         "return",
-        "PPO return (same reward)",
-        "mean |u - mu|",
+        "PPO return, same reward (ours vs it)",
+        "mean \\|u - mu\\|",
         "mu_eq",
         "active % (CAV / followers)",
         "active % (feas. / a_min)",

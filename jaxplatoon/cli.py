@@ -230,6 +230,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="penalty b_j on the follower slacks of the safety layer (paper: 1); the S2 "
         "case studies hold here with 10",
     )
+    r.add_argument(
+        "--coupling",
+        choices=COUPLINGS,
+        help="the coupling of the safe controllers (default: TrainConfig's; consistent is "
+        "the paper's literal estimator)",
+    )
+    r.add_argument("--correction-weight", type=float, help="lambda of a penalty coupling")
+    r.add_argument("--no-ablation", action="store_true", help="skip the coupling ablation stage")
     return p
 
 
@@ -243,11 +251,17 @@ def _reproduce(args) -> int:
         if args.seeds < 1:
             return _error(f"--seeds must be >= 1, got {args.seeds}")
         rc = dataclasses.replace(rc, seeds=args.seeds)
-    if args.slack_weight is not None:
-        try:
-            rc = dataclasses.replace(rc, train=rc.train.replace(slack_weight=args.slack_weight))
-        except ValueError as err:
-            return _error(str(err))
+    changes = {
+        k: getattr(args, k)
+        for k in ("slack_weight", "coupling", "correction_weight")
+        if getattr(args, k) is not None
+    }
+    try:
+        rc = dataclasses.replace(rc, train=rc.train.replace(**changes))
+    except ValueError as err:
+        return _error(str(err))
+    if args.no_ablation:
+        rc = dataclasses.replace(rc, ablation=())
     reproduce(args.out, rc, report=lambda msg: print(msg, flush=True))
     return 0
 

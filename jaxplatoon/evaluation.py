@@ -111,7 +111,7 @@ def eval_markdown(ev: dict) -> str:
                 "collision rate",
                 "mean CAV headway (s)",
                 "string-stability ratio",
-                "mean |u - mu| (m/s^2)",
+                "mean \\|u - mu\\| (m/s^2)",
                 "rows active (% of steps)",
             ],
             train_rows,

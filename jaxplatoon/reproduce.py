@@ -526,12 +526,20 @@ def claims(metrics: dict) -> list[dict]:
         {"car_following": True, "ppo": True, "safe_rl": True, "safe_rl_si": False},
     )
     alt = cases.get("safe_rl_nominal_333", {}).get("S2_hdv4_surges")
+    alt_si = cases.get("safe_rl_si_nominal_333", {}).get("S2_hdv4_surges")
     if alt is not None:
         k = sum(s >= 0 for s in alt["collision_step"])
-        r["note"] = (
+        note = (
             f"safe RL without SI uses the nominal model (1, 1, 1); with the authors' "
-            f"(3, 3, 3) at test time {k}/{len(alt['collision_step'])} seeds collide. " + r["note"]
-        ).strip()
+            f"(3, 3, 3) at test time {k}/{len(alt['collision_step'])} seeds collide"
+        )
+        if alt_si is not None:  # the authors' "without SI": their SI actor, nominal model
+            k = sum(s >= 0 for s in alt_si["collision_step"])
+            note += (
+                '; the authors\' own "without SI" (the SI-trained actor evaluated with the '
+                f"nominal (3, 3, 3)) collides in {k}/{len(alt_si['collision_step'])} seeds"
+            )
+        r["note"] = (note + ". " + r["note"]).strip()
     rows.append(r)
     return rows
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxplatoon as jp
-from jaxplatoon import analysis, reproduce
+from jaxplatoon import ablation, analysis, reproduce
 
 
 def test_safety_region_agrees_with_the_cells_run_one_by_one():
@@ -99,6 +99,7 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
         "states_S1_hdv1_brakes.png",
         "states_S2_hdv3_surges.png",
         "states_S2_hdv4_surges.png",
+        "ablation.png",
     }
     for name in figures:
         assert (tmp_path / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
@@ -108,8 +109,15 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
     assert len(rows) == 9 and all(r["holds"] in ("yes", "no", "direction only") for r in rows)
     for r in rows:
         assert r["claim"] in report
-    for stage in ("train", "analyses", "figures"):
+    for stage in ("train", "ablation", "analyses", "figures"):
         assert f"{stage} " in report
+    # the coupling ablation: a row per variant, with PPO of the same reward as baseline
+    abl = metrics["ablation"]
+    assert "## Coupling ablation" in report and abl["chosen"] in abl["variants"]
+    assert len(abl["variants"]) == len(reproduce.SMOKE.ablation)
+    for name, row in abl["variants"].items():
+        assert name in report and len(row["return"]) == reproduce.SMOKE.seeds
+        assert set(row["verdict"]) == {*ablation.SAFETY, "return", "correction"}
     assert any("update 6/6" in line for line in log)
     # a second run reuses each complete training run: restored, not retrained
     log.clear()

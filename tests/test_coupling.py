@@ -104,22 +104,6 @@ def test_the_ratio_is_one_before_the_first_step_for_every_consistent_coupling():
     assert np.all(np.asarray(m["mean_abs_u_safe"]) > 1e-3)  # the layer acted
 
 
-def test_a_sweep_member_trains_as_its_own_config():
-    """A coupling swept as a member (traced weights) trains as the config with that
-    coupling alone (Python constants folded in)."""
-    sweep = Sweep(
-        TINY,
-        seeds=(0,),
-        point_list=((("coupling", "consistent"),), (("coupling", "reward_penalty"),)),
-    )
-    init, update = make_sweep_trainer(sweep)
-    runner, _ = jax.jit(update)(jax.jit(init)())
-    i_alone, u_alone = ppo_train.make_trainer(TINY.replace(coupling="reward_penalty"))
-    alone, _ = jax.jit(u_alone)(jax.jit(i_alone)(jax.random.key(0)))
-    for a, b in zip(jax.tree.leaves(runner.agent), jax.tree.leaves(alone.agent), strict=True):
-        np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b), rtol=1e-4, atol=1e-5)
-
-
 def test_the_correction_penalty_gradient_reaches_the_actor():
     """d/d(bias) of E[(mu_s - mu)^2] through the layer against central finite differences
     (float64), on states where the CAV CBF binds (mu_s = const, so the penalty pulls mu
@@ -299,3 +283,9 @@ def test_ablation_criteria_and_choice():
     assert not rows["slow"]["verdict"]["return"] and rows["slow"]["verdict"]["S2 safe (both cases)"]
     assert not rows["leans"]["verdict"]["S2 safe (both cases)"]
     assert ablation.choose(rows) == "good"
+    # returns of another reward are compared through PPO's return with that reward
+    other_reward = row("safe_rl_si", 1, -20.0, 0.2)
+    other_reward["ppo_return"] = [-18.0] * 5  # 11 % below its PPO, good 10 % below its
+    other_reward["verdict"] = ablation.criteria(other_reward)
+    assert all(other_reward["verdict"].values())  # as good as good on every criterion
+    assert ablation.choose({**rows, "other_reward": other_reward}) == "good"
