@@ -52,10 +52,12 @@ class TrainConfig:
     init_k_feas: float = field(default=10.0, metadata={"optional": True})
     # the penalty b_j on the follower slacks of the safety layer's QP (paper: 1)
     slack_weight: float = field(default=1.0, metadata={"optional": True})
-    # the policy-QP coupling (one of COUPLINGS) and the weight of its penalty
-    # (files written before the field existed were trained with "consistent")
+    # The policy-QP coupling (one of COUPLINGS) and the weight of its penalty. The default,
+    # reward_penalty with weight 1, was chosen by the coupling ablation of `make reproduce`
+    # (results/REPORT.md); "consistent" is the paper's literal estimator. Files written
+    # before the field existed were trained with "consistent".
     coupling: str = field(
-        default="consistent", metadata={"optional": True, "missing": "consistent"}
+        default="reward_penalty", metadata={"optional": True, "missing": "consistent"}
     )
     correction_weight: float = field(default=1.0, metadata={"optional": True})
     qp_method: str = "ipm"
