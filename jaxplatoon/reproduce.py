@@ -474,16 +474,21 @@ def claims(metrics: dict) -> list[dict]:
             if not right and not should_collide:
                 wrong.append(name)
         note = ""
-        if wrong:  # the evidence on why a safe controller collided
+        if wrong:  # the evidence on the colliding seeds of a safe controller
             c = cases[wrong[-1]][case]
+            hit = [i for i, step in enumerate(c["collision_step"]) if step >= 0]
+            u_rl = np.asarray(c["u_rl_mean_8s"])[hit]
+            v_top = np.asarray(c["v_cav_max_8s"])[hit]
+            pc = train_cfg["platoon"]
+            cap = pc["v_star"] + tau * abs(pc["a_min"])
             note = (
-                f"{wrong[-1]} in the first 8 s: mean u_rl {np.mean(c['u_rl_mean_8s']):.2f} "
-                f"m/s^2 (the actor brakes and leaves the lifting to the soft follower CBF: "
-                f"with b_j = {b:g} and tau = {tau:g} s the QP corrects only b tau^2 / "
-                f"(1 + b tau^2) = {100 * b * tau**2 / (1 + b * tau**2):.1f} % of a follower "
-                "CBF's violation through u and leaves the rest in the slack), "
-                f"CAV top speed {np.mean(c['v_cav_max_8s']):.2f} m/s (the hard feasibility "
-                "bound caps it at v_(c-1) + tau |a_min| = 16.5 m/s; the surging HDV holds 19)"
+                f"{wrong[-1]}, colliding seeds {hit}: mean u_rl over the first 8 s "
+                f"{', '.join(f'{x:.2f}' for x in u_rl)} m/s^2, CAV top speed "
+                f"{', '.join(f'{x:.2f}' for x in v_top)} m/s (the feasibility bound caps it "
+                f"near v_(c-1) + tau |a_min| = {cap:.1f} m/s); with b_j = {b:g} and tau = "
+                f"{tau:g} s the QP corrects only b tau^2 / (1 + b tau^2) = "
+                f"{100 * b * tau**2 / (1 + b * tau**2):.1f} % of a follower CBF's violation "
+                "through u and leaves the rest in the slack"
             )
         return {
             "claim": claim,
@@ -594,10 +599,46 @@ def ablation_section(metrics: dict) -> list[str]:
         f"were trained with: **{default}**"
         + (" (the same)." if chosen == default else " (not the recommended variant)."),
         "",
+        *_shortfall(doc),
         "![coupling ablation](figures/ablation.png)",
         "",
     ]
     return lines
+
+
+def _shortfall(doc: dict) -> list[str]:
+    """Which criteria the recommended variant fails, with its measurements."""
+    chosen = doc["variants"].get(doc["chosen"]) if doc["chosen"] else None
+    if chosen is None:
+        return []
+    failed = [k for k, ok in chosen["verdict"].items() if not ok]
+    if not failed:
+        return ["It meets every criterion.", ""]
+    c = doc["criteria"]
+    col = chosen["collides"]
+    both = zip(col["S2_hdv3_surges"], col["S2_hdv4_surges"], strict=True)
+    s2_safe = sum(not (a or b) for a, b in both)
+    measured = {
+        "S2 safe (both cases)": f"S2 safe in both cases in {s2_safe}/{len(chosen['return'])} seeds",
+        "S1 safe": "S1 collides in some seed",
+        "S1 region": f"S1 region {_fmt_ci(chosen['s1_region_gain_percent'])} % against "
+        f"+{c['s1_region_gain_percent']:g} %",
+        "S2 duration": f"S2 safe duration {_fmt_ci(chosen['s2_duration_gain_s'])} s against "
+        f"+{c['s2_duration_gain_s']:g} s",
+        "return": f"return {100 * ablation.relative_return(chosen):+.0f} % of PPO's against "
+        f"-{100 * c['return_within']:g} %",
+        "correction": f"mean |u - mu| {_fmt_ci(chosen['correction'])} m/s^2 against "
+        f"{c['max_correction']:g}",
+    }
+    others = sum(all(r["verdict"].values()) for r in doc["variants"].values())
+    return [
+        ("No variant meets every criterion" if not others else "")
+        + ("; the" if not others else "The")
+        + " recommended one fails: "
+        + "; ".join(measured[k] for k in failed)
+        + ".",
+        "",
+    ]
 
 
 def _reward_name(reward: dict) -> str:

@@ -289,3 +289,24 @@ def test_ablation_criteria_and_choice():
     other_reward["verdict"] = ablation.criteria(other_reward)
     assert all(other_reward["verdict"].values())  # as good as good on every criterion
     assert ablation.choose({**rows, "other_reward": other_reward}) == "good"
+
+
+def test_without_termination_a_collision_is_counted_once_and_kept_from_si():
+    """With the authors' reward a collision does not end the episode: the trainer counts
+    the step on which it begins (``collided``), not the steps the platoon stays crashed,
+    and neither of them is given to the identification."""
+    cfg = TINY.replace(platoon=PlatoonConfig(reward=REWARD_PRESETS["authors"]))
+    c = ppo_train.components(cfg)
+    runner = jax.jit(lambda k: ppo_train.init_runner(c, k))(jax.random.key(0))
+    st = runner.env_state
+    st = st.replace(s=st.s.at[0, 4].set(0.05), v=st.v.at[0, 4].set(18.0))  # platoon 0 crashes
+    runner = runner._replace(env_state=st)
+    step = jax.jit(lambda r, k: ppo_train.env_step(c, r, k))
+    r1, t1 = step(runner, jax.random.key(1))
+    r2, t2 = step(r1, jax.random.key(2))
+    assert bool(t1.collided[0]) and not bool(t1.terminated[0])
+    assert float(r1.env_state.s[0, 4]) <= 0.0  # still crashed: no reset
+    assert not bool(t2.collided[0]) and not np.any(np.asarray(t1.collided[1:]))
+    # shared learned SI, one replay per HDV position: 2 steps x 8 platoons, less platoon
+    # 0's two steps (the crash and the crashed state)
+    np.testing.assert_array_equal(np.asarray(r2.si_state.replay.count), [14, 14, 14])

@@ -457,6 +457,12 @@ def test_the_end_of_a_run_through_the_cli(tmp_path, capsys, monkeypatch):
     assert status["complete"] and status["updates"] == 2 and status["env_steps"] == 256
     ev = json.loads((run_dir / "eval.json").read_text())
     assert set(ev) == {"safe_rl", "car_following"} and len(ev["safe_rl"]) == 5
+    # the layer's diagnostics: its correction of the mean and how often each row binds
+    train_row = ev["safe_rl"]["training scenario"]
+    assert train_row["mean_abs_u_safe"] >= 0 and set(train_row["active"]) == set(
+        safety.row_names(5, 2)
+    )
+    assert "active" not in ev["car_following"]["training scenario"]
     assert "# Evaluation" in out and "update    2/2" in out
     again = run("train", *tiny)
     assert "is complete" in again and "# Evaluation" in again
