@@ -45,6 +45,9 @@ class Variant(NamedTuple):
     reward: str  # a REWARD_PRESETS key
     coupling: str
     weight: float | None = None  # correction_weight of a penalty coupling
+    # variants of one controller and reward train as one sweep; a named group trains as a
+    # sweep of its own (added later without retraining the others)
+    group: str = ""
 
     @property
     def name(self) -> str:
@@ -66,6 +69,10 @@ VARIANTS = (
     Variant("safe_rl_si", "paper", "reward_penalty", 0.3),
     Variant("safe_rl_si", "paper", "reward_penalty", 1.0),
     Variant("safe_rl_si", "paper", "reward_penalty", 3.0),
+    Variant("safe_rl_si", "paper", "mean_penalty_actor", 0.1, "actor"),
+    Variant("safe_rl_si", "paper", "mean_penalty_actor", 0.3, "actor"),
+    Variant("safe_rl_si", "paper", "mean_penalty_actor", 1.0, "actor"),
+    Variant("safe_rl_si", "paper", "mean_penalty_actor", 3.0, "actor"),
     Variant("safe_rl_si", "authors", "authors"),
     Variant("safe_rl_si", "authors", "reward_penalty", 1.0),
     Variant("safe_rl", "paper", "consistent"),
@@ -103,25 +110,30 @@ def config_of(base: TrainConfig, controller: str, reward: str) -> TrainConfig:
 
 
 def groups(variants) -> dict:
-    """``{(controller, reward): [variant, ...]}`` in order, PPO (consistent) added for every
-    reward a variant uses: what trains as one sweep."""
+    """``{(controller, reward, group): [variant, ...]}`` in order, PPO (consistent) added
+    for every reward a variant uses: what trains as one sweep."""
     out: dict = {}
     for reward in dict.fromkeys(v.reward for v in variants):
-        out[("ppo", reward)] = [Variant("ppo", reward, "consistent")]
+        out[("ppo", reward, "")] = [Variant("ppo", reward, "consistent")]
     for v in variants:
-        out.setdefault((v.controller, v.reward), []).append(v)
+        out.setdefault((v.controller, v.reward, v.group), []).append(v)
     return out
+
+
+def _dir_name(key) -> str:
+    controller, reward, group = key
+    return f"{controller}_{reward}" + (f"_{group}" if group else "")
 
 
 def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh_for=None):
     """Every group of :func:`groups` as one sweep in ``out/<controller>_<reward>/``
     (complete sweeps are reused, interrupted ones resumed); returns ``{(controller,
-    reward): (sweep, runner, rows)}``. ``mesh_for(members)`` may give a member mesh."""
+    reward, group): (sweep, runner, rows)}``. ``mesh_for(members)`` may give a member mesh."""
     # the base's own coupling is fixed, so that a later change of the default neither
     # changes these sweeps nor stops a complete one from being reused
     base = base.replace(coupling="consistent", correction_weight=1.0)
     trained = {}
-    for (controller, reward), vs in groups(variants).items():
+    for (controller, reward, group), vs in groups(variants).items():
         sweep = Sweep(
             config_of(base, controller, reward),
             seeds=tuple(range(seeds)),
@@ -138,13 +150,13 @@ def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh
 
         runner, rows, _ = sweep_run(
             sweep,
-            out / f"{controller}_{reward}",
+            out / _dir_name((controller, reward, group)),
             progress=progress,
             report=lambda msg: None,
             evaluate_at_end=False,
             mesh=None if mesh_for is None else mesh_for(members),
         )
-        trained[(controller, reward)] = (sweep, runner, rows)
+        trained[(controller, reward, group)] = (sweep, runner, rows)
     return trained
 
 
@@ -263,12 +275,13 @@ def run(
             summ = _summaries(_members(res, idx), names, budget.durations)
             per_group.setdefault(key, []).append((point, summ))
     rows = {}
-    for (controller, reward), entries in per_group.items():
+    for (controller, reward, group), entries in per_group.items():
         if controller == "ppo":
             continue
-        ppo = per_group[("ppo", reward)][0][1]
+        ppo = per_group[("ppo", reward, "")][0][1]
         for point, summ in entries:
-            v = Variant(controller, reward, point["coupling"], point.get("correction_weight"))
+            w = point.get("correction_weight")
+            v = Variant(controller, reward, point["coupling"], w, group)
             rows[v.name] = {
                 "variant": v._asdict(),
                 **summ,
@@ -277,7 +290,7 @@ def run(
             rows[v.name]["verdict"] = criteria(rows[v.name])
     ppo_rows = {
         Variant("ppo", reward, "consistent").name: e[0][1]
-        for (controller, reward), e in per_group.items()
+        for (controller, reward, _), e in per_group.items()
         if controller == "ppo"
     }
     doc = {

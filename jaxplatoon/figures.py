@@ -205,7 +205,13 @@ def ablation_figure(doc: dict, path) -> None:
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
-    markers = {"consistent": "o", "authors": "s", "mean_penalty": "^", "reward_penalty": "D"}
+    markers = {
+        "consistent": "o",
+        "authors": "s",
+        "mean_penalty": "^",
+        "mean_penalty_actor": "v",
+        "reward_penalty": "D",
+    }
     colors = {}
     for r in doc["variants"].values():
         v = r["variant"]

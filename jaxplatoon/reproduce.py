@@ -570,7 +570,7 @@ def ablation_section(metrics: dict) -> list[str]:
         "safe_rl_si",
         _reward_name(train["platoon"]["reward"]),
         train.get("coupling", "consistent"),
-        train.get("correction_weight") if train.get("coupling", "").endswith("penalty") else None,
+        train.get("correction_weight") if "penalty" in train.get("coupling", "") else None,
     ).name
     chosen = doc["chosen"]
     c = doc["criteria"]

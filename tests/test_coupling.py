@@ -31,7 +31,7 @@ TINY = TrainConfig(
     init_log_std=1.0,
     updates_per_chunk=1,
 )
-COUPLINGS = ("consistent", "authors", "mean_penalty", "reward_penalty")
+COUPLINGS = ("consistent", "authors", "mean_penalty", "mean_penalty_actor", "reward_penalty")
 
 
 def _crowded_runner(c, key):
@@ -80,18 +80,19 @@ def test_authors_coupling_stores_the_executed_action_with_the_clipped_samples_lo
 
 
 def test_the_ratio_is_one_before_the_first_step_for_every_consistent_coupling():
-    """All four couplings as members of one sweep (one program): the update's first ratio
-    is exactly 1 for consistent, mean_penalty and reward_penalty; the authors' estimator is
-    biased wherever the layer moved the sample."""
+    """Every coupling as a member of one sweep (one program): the update's first ratio is
+    exactly 1 for consistent, both mean penalties and reward_penalty; the authors'
+    estimator is biased wherever the layer moved the sample."""
     sweep = Sweep(
         TINY,
         seeds=(0,),
         point_list=tuple((("coupling", c), ("correction_weight", 1.0)) for c in COUPLINGS),
     )
     h, axes = member_hyper(sweep)
-    np.testing.assert_array_equal(np.asarray(h.store_executed), [0, 1, 0, 0])
-    np.testing.assert_array_equal(np.asarray(h.correction_loss), [0, 0, 1, 0])
-    np.testing.assert_array_equal(np.asarray(h.correction_reward), [0, 0, 0, 1])
+    np.testing.assert_array_equal(np.asarray(h.store_executed), [0, 1, 0, 0, 0])
+    np.testing.assert_array_equal(np.asarray(h.correction_loss), [0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(np.asarray(h.correction_loss_actor), [0, 0, 0, 1, 0])
+    np.testing.assert_array_equal(np.asarray(h.correction_reward), [0, 0, 0, 0, 1])
     assert axes.lr is None and axes.store_executed == 0
     init, update = make_sweep_trainer(sweep)
     _, m = jax.jit(update)(jax.jit(init)())
@@ -135,6 +136,46 @@ def test_the_correction_penalty_gradient_reaches_the_actor():
             fd = float((penalty(bias + eps, st) - penalty(bias - eps, st)) / (2 * eps))
             assert abs(g) > 1e-3, g  # the penalty acts on the actor here
             np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-8)
+
+
+def test_the_actor_only_penalty_reaches_the_actor_and_not_the_gains():
+    """mean_penalty_actor: the same E[(mu_s - mu)^2] (its closed-form pass equals the
+    layer's IPM answer), with a gradient that reaches the actor (against central finite
+    differences on the output bias) and is exactly zero on theta_cbf, where the plain
+    penalty's is not."""
+    cfg = TINY.replace(qp_method="ipm")
+    c = ppo_train.components(cfg)
+    runner = jax.jit(lambda k: _crowded_runner(c, k))(jax.random.key(6))
+    _, tr = jax.jit(lambda r, k: ppo_train.env_step(c, r, k))(runner, jax.random.key(7))
+    h = ppo_train.hyper(cfg)
+    p = runner.env_params
+
+    def penalties(agent):
+        mu, mu_s = jax.vmap(
+            lambda o, s, v, f: ppo_train.policy_mean(agent, o, s, v, f, p, c.safe_action)
+        )(tr.obs, tr.s, tr.v, tr.f_hat)
+        fixed = ppo_train._actor_penalty(c, h, agent, mu, tr, p)
+        return fixed, jnp.mean((mu_s - mu) ** 2)
+
+    fixed, full = jax.jit(penalties)(runner.agent)
+    assert float(full) > 1e-2  # the layer corrects these means
+    np.testing.assert_allclose(float(fixed), float(full), rtol=1e-4)
+    g = jax.jit(jax.grad(lambda a: penalties(a)[0]))(runner.agent)
+    g_full = jax.jit(jax.grad(lambda a: penalties(a)[1]))(runner.agent)
+    assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g["cbf"]))
+    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g_full["cbf"])) > 1e-4
+    bias = np.asarray(g["actor"]["params"]["Dense_2"]["bias"])
+    assert np.abs(bias).max() > 1e-4
+
+    def at_bias(b):
+        ag = {**runner.agent, "actor": {"params": {**runner.agent["actor"]["params"]}}}
+        ag["actor"]["params"]["Dense_2"] = {**runner.agent["actor"]["params"]["Dense_2"], "bias": b}
+        return penalties(ag)[0]
+
+    b0 = runner.agent["actor"]["params"]["Dense_2"]["bias"]
+    eps = 1e-2
+    fd = (at_bias(b0 + eps) - at_bias(b0 - eps)) / (2 * eps)
+    np.testing.assert_allclose(bias[0], float(fd), rtol=2e-2, atol=1e-4)
 
 
 def test_the_mean_penalty_enters_the_loss_with_its_weight():

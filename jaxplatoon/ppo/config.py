@@ -21,9 +21,12 @@ DEFAULT_ESTIMATOR = {"ppo": "nominal", "safe_rl": "nominal", "safe_rl_si": "lear
 #   moved the sample); PPO's clipping then pushes the mean out of the layer's active set.
 # - "mean_penalty": consistent, plus correction_weight * E[(mu_s - mu)^2] in the actor's
 #   loss, differentiated through the layer (the mean is pulled out of the active set).
+# - "mean_penalty_actor": as mean_penalty, but the penalty reaches the actor only: it is
+#   computed with the layer's gains held fixed (a second, closed-form pass of the same QP),
+#   so it cannot buy a smaller correction by weakening the constraints.
 # - "reward_penalty": consistent, with correction_weight * (u - a)^2 subtracted from the
 #   learning reward (the layer's correction of the executed sample costs return).
-COUPLINGS = ("consistent", "authors", "mean_penalty", "reward_penalty")
+COUPLINGS = ("consistent", "authors", "mean_penalty", "mean_penalty_actor", "reward_penalty")
 
 
 @dataclass(frozen=True)

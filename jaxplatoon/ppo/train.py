@@ -99,17 +99,20 @@ class Hyper(NamedTuple):
     slack_weight: object
     store_executed: object
     correction_loss: object
+    correction_loss_actor: object
     correction_reward: object
 
 
 def coupling_values(coupling: str, weight: float) -> dict:
     """The coupling as numbers: ``store_executed`` (1.0: the update scores the executed
     action, the authors' estimator; 0.0: the sample), ``correction_loss`` (the weight of
-    E[(mu_s - mu)^2] in the loss) and ``correction_reward`` (the weight of (u - a)^2
-    subtracted from the learning reward)."""
+    E[(mu_s - mu)^2] in the loss), ``correction_loss_actor`` (the same with the layer's
+    gains held fixed in it) and ``correction_reward`` (the weight of (u - a)^2 subtracted
+    from the learning reward)."""
     return {
         "store_executed": 1.0 if coupling == "authors" else 0.0,
         "correction_loss": float(weight) if coupling == "mean_penalty" else 0.0,
+        "correction_loss_actor": float(weight) if coupling == "mean_penalty_actor" else 0.0,
         "correction_reward": float(weight) if coupling == "reward_penalty" else 0.0,
     }
 
@@ -382,7 +385,28 @@ def loss_fn(c: Components, h: Hyper, agent, mb: Transition, adv, targets, env_pa
     # mean_penalty: the layer's correction of the mean, differentiated through the QP
     penalty = jnp.mean((mu_s - mu) ** 2)
     aux["correction_penalty"] = penalty
-    return total + _weighted(h.correction_loss, penalty), aux
+    total = total + _weighted(h.correction_loss, penalty)
+    if not (isinstance(h.correction_loss_actor, int | float) and h.correction_loss_actor == 0):
+        fixed = _actor_penalty(c, h, agent, mu, mb, env_params_mb)
+        total = total + h.correction_loss_actor * fixed
+    return total, aux
+
+
+def _actor_penalty(c: Components, h: Hyper, agent, mu, mb: Transition, env_params_mb):
+    """E[(mu_s - mu)^2] with the layer's gains held fixed (``mean_penalty_actor``): the same
+    QP solved again in closed form (:func:`jaxplatoon.cbf.solve_exact`, the exact active-set
+    sensitivity in u_rl) on stop-gradient gains, so its gradient reaches the actor only."""
+    cbf_fixed = jax.lax.stop_gradient(agent["cbf"])
+
+    def one(m, s, v, f_hat, ep):
+        st = env.EnvState(s=s, v=v, t=jnp.int32(0))
+        u, _ = safety.safe_action(cbf_fixed, m, st, f_hat, ep, "exact", slack_weight=h.slack_weight)
+        return u
+
+    mu_fixed = jax.vmap(one, in_axes=(0, 0, 0, 0, _platoon_axis(c)))(
+        mu, mb.s, mb.v, mb.f_hat, env_params_mb
+    )
+    return jnp.mean((mu_fixed - mu) ** 2)
 
 
 def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key):
