@@ -35,7 +35,7 @@ from jaxplatoon.ppo.train import mean_at_equilibrium, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
 from jaxplatoon.safety import gain_summary, row_names
-from jaxplatoon.scenarios import brake_ahead
+from jaxplatoon.scenarios import brake_ahead, case_studies
 
 
 class Variant(NamedTuple):
@@ -75,10 +75,16 @@ VARIANTS = (
     Variant("safe_rl_si", "paper", "mean_penalty_actor", 3.0, "actor"),
     Variant("safe_rl_si", "authors", "authors"),
     Variant("safe_rl_si", "authors", "reward_penalty", 1.0),
+    Variant("safe_rl_si", "authors", "consistent", group="cross"),
+    Variant("safe_rl_si", "authors", "mean_penalty", 1.0, "cross"),
     Variant("safe_rl", "paper", "consistent"),
     Variant("safe_rl", "paper", "authors"),
     Variant("safe_rl", "paper", "mean_penalty", 1.0),
     Variant("safe_rl", "paper", "reward_penalty", 1.0),
+    Variant("safe_rl", "authors", "consistent"),
+    Variant("safe_rl", "authors", "authors"),
+    Variant("safe_rl", "authors", "mean_penalty", 1.0),
+    Variant("safe_rl", "authors", "reward_penalty", 1.0),
 )
 SMOKE_VARIANTS = (
     Variant("safe_rl_si", "paper", "consistent"),
@@ -87,7 +93,7 @@ SMOKE_VARIANTS = (
 
 ABLATION_MAGNITUDES = tuple(np.round(np.arange(13) * 0.5, 1))  # 0 to 6 m/s^2
 ABLATION_DURATIONS = tuple(np.round(np.arange(17) * 0.5, 1))  # 0 to 8 s
-CASES = analysis.CASES
+CASES = case_studies()  # an application module: arrays at import are fine here
 REGIONS = analysis.REGIONS
 
 # The rule the default is chosen by (issue "Safe RL that drives well"): S2 safe in both

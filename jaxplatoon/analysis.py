@@ -15,20 +15,13 @@ import numpy as np
 from jaxplatoon import env as env_lib
 from jaxplatoon.cbf import cbf_values
 from jaxplatoon.rollout import Trajectory, rollout
-from jaxplatoon.scenarios import brake_ahead, grid_cell, surge_behind
+from jaxplatoon.scenarios import grid_cell
 
 # The paper's safety-region grid: magnitude 0-6 m/s^2 x duration 0-8 s, step 0.1.
 REGION_MAGNITUDES = np.round(np.arange(61) * 0.1, 1)
 REGION_DURATIONS = np.round(np.arange(81) * 0.1, 1)
-# The paper's four case studies (S1: HDV 1 or the head brakes at -4 m/s^2; S2: HDV 3 or
-# HDV 4 surges at +1 m/s^2) and its two safety regions as (vehicle, sign): HDV 1 brakes,
-# HDV 3 surges.
-CASES = {
-    "S1_hdv1_brakes": brake_ahead(vehicle=1, decel=4.0),
-    "S1_head_brakes": brake_ahead(vehicle=0, decel=4.0),
-    "S2_hdv3_surges": surge_behind(vehicle=3, accel=1.0),
-    "S2_hdv4_surges": surge_behind(vehicle=4, accel=1.0),
-}
+# The paper's two safety regions as (vehicle, sign): HDV 1 brakes, HDV 3 surges (its case
+# studies: jaxplatoon.scenarios.case_studies).
 REGIONS = {"S1": (1, -1.0), "S2": (3, 1.0)}
 
 

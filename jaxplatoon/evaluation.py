@@ -16,18 +16,14 @@ from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.io import markdown_table
 from jaxplatoon.rollout import simulate
 from jaxplatoon.safety import row_names
-from jaxplatoon.scenarios import Disturbance, brake_ahead, surge_behind
+from jaxplatoon.scenarios import Disturbance, case_studies, describe
 
 
 def scenario_suite() -> dict[str, Disturbance]:
-    """The paper's case studies, by name: S1 (HDV 1 or the head brakes at -4 m/s^2 for
-    2.5 s, then holds 2.5 s) and S2 (HDV 3 or 4 surges at +1 m/s^2 for 4 s, then holds 4 s)."""
-    return {
-        "S1 brake ahead (HDV 1, -4 m/s^2, 2.5 s + 2.5 s)": brake_ahead(vehicle=1, decel=4.0),
-        "S1 brake ahead (head, -4 m/s^2, 2.5 s + 2.5 s)": brake_ahead(vehicle=0, decel=4.0),
-        "S2 surge behind (HDV 3, +1 m/s^2, 4 s + 4 s)": surge_behind(vehicle=3, accel=1.0),
-        "S2 surge behind (HDV 4, +1 m/s^2, 4 s + 4 s)": surge_behind(vehicle=4, accel=1.0),
-    }
+    """The paper's case studies (:func:`jaxplatoon.scenarios.case_studies`) by title: S1
+    (HDV 1 or the head brakes at -4 m/s^2 for 2.5 s, then holds 2.5 s) and S2 (HDV 3 or 4
+    surges at +1 m/s^2 for 4 s, then holds 4 s)."""
+    return {describe(d): d for d in case_studies().values()}
 
 
 def evaluate_controllers(

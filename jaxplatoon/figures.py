@@ -204,7 +204,7 @@ def ablation_figure(doc: dict, path) -> None:
     from jaxplatoon.analysis import mean_ci
 
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    fig, ax = plt.subplots(figsize=(9.5, 4.5))
     markers = {
         "consistent": "o",
         "authors": "s",
@@ -238,7 +238,7 @@ def ablation_figure(doc: dict, path) -> None:
     ax.set_xlabel("mean |u - mu| on the training scenario (m/s^2)")
     ax.set_ylabel("return on the training scenario")
     ax.set_title("Coupling ablation (filled: S2 safe in both cases)")
-    ax.legend(fontsize=7, loc="lower left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     _save(fig, path)
     plt.close(fig)

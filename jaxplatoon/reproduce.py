@@ -37,11 +37,11 @@ from jaxplatoon.ppo.config import PRESETS, TrainConfig
 from jaxplatoon.ppo.train import make_chunk, make_trainer, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
-from jaxplatoon.scenarios import brake_ahead
+from jaxplatoon.scenarios import brake_ahead, case_studies
 
 TRAINED = ("ppo", "safe_rl", "safe_rl_si")
 CONTROLLERS = ("car_following", *TRAINED)
-CASES = analysis.CASES
+CASES = case_studies()  # an application module: arrays at import are fine here
 REGIONS = analysis.REGIONS
 POPULATIONS = {
     "identical OVM": PlatoonConfig(),

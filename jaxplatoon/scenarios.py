@@ -43,6 +43,28 @@ def surge_behind(vehicle=3, accel=1.0, t_accel=4.0, t_hold=4.0) -> Disturbance:
     )
 
 
+def case_studies() -> dict[str, Disturbance]:
+    """The paper's four case studies (Sec. "Testing Results") by key, the one definition
+    that the evaluation, the analyses and the reproduction read: S1, HDV 1 or the head
+    brakes at -4 m/s^2; S2, HDV 3 or HDV 4 surges at +1 m/s^2. Built when called, so that
+    importing the package makes no array (``jax.distributed.initialize`` must come first)."""
+    return {
+        "S1_hdv1_brakes": brake_ahead(vehicle=1, decel=4.0),
+        "S1_head_brakes": brake_ahead(vehicle=0, decel=4.0),
+        "S2_hdv3_surges": surge_behind(vehicle=3, accel=1.0),
+        "S2_hdv4_surges": surge_behind(vehicle=4, accel=1.0),
+    }
+
+
+def describe(d: Disturbance) -> str:
+    """A case study's title from its own fields, e.g. ``S1 brake ahead (HDV 1, -4 m/s^2,
+    2.5 s + 2.5 s)``: braking is S1 (brake ahead), accelerating S2 (surge behind)."""
+    v, a = int(d.vehicle), float(d.accel)
+    who = "head" if v == 0 else f"HDV {v}"
+    kind = "S1 brake ahead" if a < 0 else "S2 surge behind"
+    return f"{kind} ({who}, {a:+g} m/s^2, {float(d.t_active):g} s + {float(d.t_hold):g} s)"
+
+
 def grid_cell(vehicle, magnitude, duration, sign, dt=0.1) -> Disturbance:
     """A safety-region cell: ``sign * magnitude`` for the first half of a ``duration``-second
     window, then 0 for the rest.

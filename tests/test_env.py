@@ -408,3 +408,20 @@ def test_rollout_metrics_on_a_hand_built_trajectory():
     assert int(jax.jit(jp.metrics)(far, p)["steps_h_negative"]) == 2
     crashed = traj._replace(s=traj.s.at[3, 2].set(0.0))
     assert bool(jax.jit(jp.metrics)(crashed, p)["collision"])
+
+
+def test_the_case_studies_are_defined_once_and_titled_from_their_fields():
+    """The evaluation's scenario titles (the keys of eval.json) are computed from the one
+    definition of the case studies, and read as the paper's S1 and S2 cases."""
+    from jaxplatoon import ablation, evaluation, reproduce, scenarios
+
+    keys = list(scenarios.case_studies())
+    assert list(reproduce.CASES) == list(ablation.CASES) == keys
+    assert list(evaluation.scenario_suite()) == [
+        "S1 brake ahead (HDV 1, -4 m/s^2, 2.5 s + 2.5 s)",
+        "S1 brake ahead (head, -4 m/s^2, 2.5 s + 2.5 s)",
+        "S2 surge behind (HDV 3, +1 m/s^2, 4 s + 4 s)",
+        "S2 surge behind (HDV 4, +1 m/s^2, 4 s + 4 s)",
+    ]
+    d = scenarios.surge_behind(vehicle=4, accel=2.5, t_accel=3.0, t_hold=1.5)
+    assert scenarios.describe(d) == "S2 surge behind (HDV 4, +2.5 m/s^2, 3 s + 1.5 s)"
