@@ -132,7 +132,7 @@ def _dir_name(key) -> str:
 
 
 def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh_for=None):
-    """Every group of :func:`groups` as one sweep in ``out/<controller>_<reward>/``
+    """Every group of :func:`groups` as one sweep in ``out/<controller>_<reward>[_<group>]/``
     (complete sweeps are reused, interrupted ones resumed); returns ``{(controller,
     reward, group): (sweep, runner, rows)}``. ``mesh_for(members)`` may give a member mesh."""
     # the base's own coupling is fixed, so that a later change of the default neither
@@ -146,9 +146,10 @@ def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh
             point_list=tuple(v.point for v in vs),
         )
         members = len(vs) * seeds
-        report(f"  ablation {controller} / {reward} reward: {len(vs)} variants x {seeds} seeds")
+        name = _dir_name((controller, reward, group))
+        report(f"  ablation {name}: {len(vs)} variants x {seeds} seeds")
 
-        def progress(done, row, what=f"{controller}/{reward}"):
+        def progress(done, row, what=name):
             report(
                 f"    {what}: update {done}/{row['num_updates']}, {row['steps_per_s']:,.0f} "
                 f"steps/s over {row['members']} members, {row['elapsed_s']:.0f} s"
@@ -156,7 +157,7 @@ def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh
 
         runner, rows, _ = sweep_run(
             sweep,
-            out / _dir_name((controller, reward, group)),
+            out / name,
             progress=progress,
             report=lambda msg: None,
             evaluate_at_end=False,
