@@ -23,19 +23,19 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxplatoon import analysis, env
+from jaxplatoon.analysis import fmt_ci
 from jaxplatoon.config import REWARD_PRESETS
 from jaxplatoon.io import atomic_write_text, markdown_table
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.sweep import Sweep, sweep_run
-from jaxplatoon.ppo.train import mean_at_equilibrium, trained_policy
+from jaxplatoon.ppo.train import PolicyParts, mean_at_equilibrium, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
 from jaxplatoon.safety import gain_summary, row_names
-from jaxplatoon.scenarios import brake_ahead, case_studies
+from jaxplatoon.scenarios import case_studies
 
 
 class Variant(NamedTuple):
@@ -167,11 +167,6 @@ def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh
     return trained
 
 
-class _Policy(NamedTuple):  # what trained_policy reads from a runner
-    agent: dict
-    si_state: object
-
-
 def _members(tree, idx):
     return jax.tree.map(lambda x: x[np.asarray(idx)], tree)
 
@@ -195,27 +190,12 @@ def evaluate(runner, config: TrainConfig, budget: Budget = Budget()):
     pc = config.platoon
     base = env.make_params(pc)
     cases = env.scenario_batch(base, CASES.values())
-    region_base = env.scenario_params(base, brake_ahead())
-    vehicles = jnp.array([v for v, _ in REGIONS.values()])
-    signs = jnp.array([s for _, s in REGIONS.values()])
 
     def one(agent, si_state):
-        pol = trained_policy(_Policy(agent, si_state), config)
+        pol = trained_policy(PolicyParts(agent, si_state), config)
         keys = jax.random.split(jax.random.key(5), train_platoons)
         m = jax.vmap(lambda k: episode_metrics(rollout(pol, k, base, steps), base))(keys)
         case = jax.vmap(lambda p: analysis.case_study(pol, p, jax.random.key(7), case_steps))(cases)
-
-        def region(v, s):
-            return analysis.safety_region(
-                pol,
-                region_base,
-                jax.random.key(3),
-                vehicle=v,
-                sign=s,
-                magnitudes=budget.magnitudes,
-                durations=budget.durations,
-                steps=steps,
-            )
 
         return {
             "return": m["return"].mean(),
@@ -225,7 +205,14 @@ def evaluate(runner, config: TrainConfig, budget: Budget = Budget()):
             "mu_eq": mean_at_equilibrium(agent, base),
             "gains": gain_summary(agent["cbf"], pc.dt, pc.cav),
             "collision_step": case["collision_step"],
-            "regions": jax.vmap(region)(vehicles, signs),
+            "regions": analysis.paper_regions(
+                pol,
+                base,
+                jax.random.key(3),
+                magnitudes=budget.magnitudes,
+                durations=budget.durations,
+                steps=steps,
+            ),
         }
 
     res = jax.jit(jax.vmap(one))(runner.agent, runner.si_state)
@@ -375,11 +362,6 @@ def choose(rows: dict) -> str | None:
     return max(cands, key=score)[0] if cands else None
 
 
-def _ci(values, digits=3) -> str:
-    m, h = analysis.mean_ci(np.asarray(values, np.float64))
-    return f"{m:.{digits}g}" if np.isnan(h) else f"{m:.{digits}g} ± {h:.2g}"
-
-
 def table(doc: dict) -> str:
     """The ablation as markdown: one row per variant (means ± 95 % intervals over seeds)."""
     rows = []
@@ -391,18 +373,18 @@ def table(doc: dict) -> str:
         rows.append(
             [
                 name,
-                _ci(r["return"]),
-                f"{_ci(r['ppo_return'])} ({100 * relative_return(r):+.0f} %)",
-                _ci(r["correction"], 2),
-                _ci(r["mu_eq"], 2),
+                fmt_ci(r["return"]),
+                f"{fmt_ci(r['ppo_return'])} ({100 * relative_return(r):+.0f} %)",
+                fmt_ci(r["correction"], 2),
+                fmt_ci(r["mu_eq"], 2),
                 " / ".join(f"{100 * np.mean(r['active'][k]):.1f}" for k in ["cav", *follower_rows]),
                 f"{100 * np.mean(r['active']['feasibility']):.1f} / "
                 f"{100 * np.mean(r['active']['lower']):.1f}",
                 " / ".join(f"{np.mean(r['gains'][k]):.2f}" for k in k_f),
                 f"{sum(col['S1_hdv1_brakes'])}/{n}, {sum(col['S1_head_brakes'])}/{n}",
                 f"{sum(col['S2_hdv3_surges'])}/{n}, {sum(col['S2_hdv4_surges'])}/{n}",
-                _ci(r["s1_region_gain_percent"], 3),
-                _ci(r["s2_duration_gain_s"], 2),
+                fmt_ci(r["s1_region_gain_percent"], 3),
+                fmt_ci(r["s2_duration_gain_s"], 2),
                 ", ".join(k for k, ok in r["verdict"].items() if not ok) or "all met",
             ]
         )

@@ -15,7 +15,7 @@ import numpy as np
 from jaxplatoon import env as env_lib
 from jaxplatoon.cbf import cbf_values
 from jaxplatoon.rollout import Trajectory, rollout
-from jaxplatoon.scenarios import grid_cell
+from jaxplatoon.scenarios import grid_cell, no_disturbance
 
 # The paper's safety-region grid: magnitude 0-6 m/s^2 x duration 0-8 s, step 0.1.
 REGION_MAGNITUDES = np.round(np.arange(61) * 0.1, 1)
@@ -117,6 +117,29 @@ def region_summary(safe, durations=REGION_DURATIONS) -> dict:
     }
 
 
+def paper_regions(policy, params, key, *, magnitudes, durations, steps=None) -> jax.Array:
+    """The paper's two safety regions (:data:`REGIONS`: HDV 1 brakes, HDV 3 surges) of one
+    policy as one vmapped :func:`safety_region` call: boolean (2, M, D), in REGIONS order.
+    ``params`` are any EnvParams of the platoon; the scenario is set here."""
+    base = env_lib.scenario_params(params, no_disturbance())  # each cell sets its own
+    vehicles = jnp.array([v for v, _ in REGIONS.values()])
+    signs = jnp.array([s for _, s in REGIONS.values()])
+
+    def one(v, s):
+        return safety_region(
+            policy,
+            base,
+            key,
+            vehicle=v,
+            sign=s,
+            magnitudes=magnitudes,
+            durations=durations,
+            steps=steps,
+        )
+
+    return jax.vmap(one)(vehicles, signs)
+
+
 # Student-t 97.5 % quantiles for 1..30 degrees of freedom (two-sided 95 % intervals).
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
          2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
@@ -133,3 +156,11 @@ def mean_ci(x, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
         return mean, np.full_like(mean, np.nan)
     t = _T975[n - 2] if n - 1 <= len(_T975) else 1.96
     return mean, t * x.std(axis=axis, ddof=1) / np.sqrt(n)
+
+
+def fmt_ci(values, digits: int = 3) -> str:
+    """``mean ± half-width`` of the 95 % interval over seeds (the mean alone for one)."""
+    m, h = mean_ci(np.asarray(values, np.float64))
+    if np.ndim(m):
+        raise ValueError("expected one value per seed")
+    return f"{m:.{digits}g}" if np.isnan(h) else f"{m:.{digits}g} ± {h:.2g}"

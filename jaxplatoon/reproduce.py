@@ -23,21 +23,21 @@ import io
 import json
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxplatoon import ablation, analysis, env
+from jaxplatoon.analysis import fmt_ci
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
 from jaxplatoon.io import atomic_write_bytes, atomic_write_text, machine, markdown_table
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
-from jaxplatoon.ppo.train import make_chunk, make_trainer, trained_policy
+from jaxplatoon.ppo.train import PolicyParts, make_chunk, make_trainer, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
-from jaxplatoon.scenarios import brake_ahead, case_studies
+from jaxplatoon.scenarios import case_studies
 
 TRAINED = ("ppo", "safe_rl", "safe_rl_si")
 CONTROLLERS = ("car_following", *TRAINED)
@@ -90,11 +90,6 @@ SMOKE = ReproduceConfig(
     ablation=ablation.SMOKE_VARIANTS,
     smoke=True,
 )
-
-
-class _Policy(NamedTuple):  # what trained_policy reads from a runner
-    agent: dict
-    si_state: object
 
 
 # ---- stage 1: training ----------------------------------------------------------------
@@ -171,7 +166,7 @@ def _per_seed(fn, runner, config: TrainConfig | None):
         return jax.tree.map(lambda x: x[None], jax.jit(lambda: fn(policy))())
 
     def one(agent, si_state):
-        return fn(trained_policy(_Policy(agent, si_state), config))
+        return fn(trained_policy(PolicyParts(agent, si_state), config))
 
     return jax.jit(jax.vmap(one))(runner.agent, runner.si_state)
 
@@ -195,26 +190,19 @@ def _case_studies(policies, rc: ReproduceConfig) -> dict:
 
 def _regions(policies, rc: ReproduceConfig) -> dict:
     """The S1 and S2 safety regions of every controller: one vmapped call per controller."""
-    base = env.scenario_params(env.make_params(), brake_ahead())
-    vehicles = jnp.array([v for v, _ in REGIONS.values()])
-    signs = jnp.array([s for _, s in REGIONS.values()])
+    base = env.make_params()
     out = {}
     for name, (runner, cfg) in policies.items():
 
         def regions(pol):
-            def one(v, s):
-                return analysis.safety_region(
-                    pol,
-                    base,
-                    jax.random.key(3),
-                    vehicle=v,
-                    sign=s,
-                    magnitudes=rc.magnitudes,
-                    durations=rc.durations,
-                    steps=rc.region_steps,
-                )
-
-            return jax.vmap(one)(vehicles, signs)
+            return analysis.paper_regions(
+                pol,
+                base,
+                jax.random.key(3),
+                magnitudes=rc.magnitudes,
+                durations=rc.durations,
+                steps=rc.region_steps,
+            )
 
         safe = np.asarray(_per_seed(regions, runner, cfg))  # (seeds, region, M, D)
         out[name] = {r: safe[:, i] for i, r in enumerate(REGIONS)}
@@ -378,13 +366,6 @@ def _region_metrics(regions: dict, durations) -> dict:
     return out
 
 
-def _fmt_ci(values, digits=3) -> str:
-    m, h = analysis.mean_ci(np.asarray(values, np.float64))
-    if np.ndim(m):
-        raise ValueError("expected one value per seed")
-    return f"{m:.{digits}g}" if np.isnan(h) else f"{m:.{digits}g} ± {h:.2g}"
-
-
 REQUIRED = ("machine", "stages", "config", "curves", "si", "cases", "regions", "statistics")
 
 
@@ -406,8 +387,8 @@ def claims(metrics: dict) -> list[dict]:
         {
             "claim": "Training with the safety layer converges faster than PPO (Fig. training)",
             "paper": "faster",
-            "ours": f"episodes to converge: safe_rl_si {_fmt_ci(conv['safe_rl_si'])}, "
-            f"safe_rl {_fmt_ci(conv['safe_rl'])}, ppo {_fmt_ci(conv['ppo'])}",
+            "ours": f"episodes to converge: safe_rl_si {fmt_ci(conv['safe_rl_si'])}, "
+            f"safe_rl {fmt_ci(conv['safe_rl'])}, ppo {fmt_ci(conv['ppo'])}",
             "holds": "yes" if faster else "no",
             "note": "converged = within 10 % of the first-to-final return gap",
         }
@@ -422,7 +403,7 @@ def claims(metrics: dict) -> list[dict]:
             {
                 "claim": f"Learned SI predicts better than RLS (MSE, vehicle {veh})",
                 "paper": "0.0019 vs 0.0024",
-                "ours": f"{_fmt_ci(lm)} vs {_fmt_ci(rm)}",
+                "ours": f"{fmt_ci(lm)} vs {fmt_ci(rm)}",
                 "holds": "yes" if np.mean(lm) < np.mean(rm) else "no",
                 "note": "the paper's text names vehicle 4; the authors' Compare_SI.py scores "
                 "their first follower model, vehicle 3 here, so both are reported",
@@ -437,7 +418,7 @@ def claims(metrics: dict) -> list[dict]:
         {
             "claim": "S1 (HDV 1 brakes): the safety layer grows the safe region",
             "paper": "almost +60 %",
-            "ours": f"{_fmt_ci(growth)} % (safe_rl_si vs ppo cells)",
+            "ours": f"{fmt_ci(growth)} % (safe_rl_si vs ppo cells)",
             "holds": "yes" if g >= 50 else ("direction only" if g > 0 else "no"),
             "note": "safe = no collision in the platoon over the episode",
         }
@@ -449,7 +430,7 @@ def claims(metrics: dict) -> list[dict]:
         {
             "claim": "S2 (HDV 3 surges): the safe duration grows on average",
             "paper": "+0.8 s",
-            "ours": f"{_fmt_ci(gain)} s (mean over magnitudes)",
+            "ours": f"{fmt_ci(gain)} s (mean over magnitudes)",
             "holds": "yes"
             if gain.mean() >= 0.6
             else ("direction only" if gain.mean() > 0 else "no"),
@@ -621,13 +602,13 @@ def _shortfall(doc: dict) -> list[str]:
     measured = {
         "S2 safe (both cases)": f"S2 safe in both cases in {s2_safe}/{len(chosen['return'])} seeds",
         "S1 safe": "S1 collides in some seed",
-        "S1 region": f"S1 region {_fmt_ci(chosen['s1_region_gain_percent'])} % against "
+        "S1 region": f"S1 region {fmt_ci(chosen['s1_region_gain_percent'])} % against "
         f"+{c['s1_region_gain_percent']:g} %",
-        "S2 duration": f"S2 safe duration {_fmt_ci(chosen['s2_duration_gain_s'])} s against "
+        "S2 duration": f"S2 safe duration {fmt_ci(chosen['s2_duration_gain_s'])} s against "
         f"+{c['s2_duration_gain_s']:g} s",
         "return": f"return {100 * ablation.relative_return(chosen):+.0f} % of PPO's against "
         f"-{100 * c['return_within']:g} %",
-        "correction": f"mean |u - mu| {_fmt_ci(chosen['correction'])} m/s^2 against "
+        "correction": f"mean |u - mu| {fmt_ci(chosen['correction'])} m/s^2 against "
         f"{c['max_correction']:g}",
     }
     others = sum(all(r["verdict"].values()) for r in doc["variants"].values())
@@ -695,7 +676,7 @@ def write_report(metrics: dict, out) -> str:
     for name, per in metrics["statistics"].items():
         for pop, st in per.items():
             stat_rows.append(
-                {"controller": name, "drivers": pop, **{k: _fmt_ci(v) for k, v in st.items()}}
+                {"controller": name, "drivers": pop, **{k: fmt_ci(v) for k, v in st.items()}}
             )
     lines += [markdown_table(["controller", "drivers", *STAT_KEYS], stat_rows), ""]
     text = "\n".join(lines)

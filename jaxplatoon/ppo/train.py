@@ -125,12 +125,15 @@ def _where(flag, x, y):
     return jnp.where(flag > 0, x, y)
 
 
+def _is_zero(weight) -> bool:
+    """A Python zero: a config's unused penalty (a traced sweep value is never one)."""
+    return isinstance(weight, int | float) and weight == 0
+
+
 def _weighted(weight, x):
     """``weight * x``, or nothing at all (0.0) for a Python zero, so the unused penalty
     of a coupling costs no computation."""
-    if isinstance(weight, int | float) and weight == 0:
-        return 0.0
-    return weight * x
+    return 0.0 if _is_zero(weight) else weight * x
 
 
 def hyper(config: TrainConfig) -> Hyper:
@@ -225,6 +228,14 @@ def policy_mean(agent, obs, s, v, f_hat, env_params, safe_action):
     st = env.EnvState(s=s, v=v, t=jnp.int32(0))
     mu_s, _ = safe_action(agent["cbf"], mu, st, f_hat, env_params)
     return mu, mu_s
+
+
+class PolicyParts(NamedTuple):
+    """What :func:`trained_policy` reads from a runner: the agent and the SI state (e.g.
+    one member's, sliced out of a stacked runner under ``vmap``)."""
+
+    agent: dict
+    si_state: object
 
 
 def trained_policy(runner, config: TrainConfig):
@@ -386,7 +397,7 @@ def loss_fn(c: Components, h: Hyper, agent, mb: Transition, adv, targets, env_pa
     penalty = jnp.mean((mu_s - mu) ** 2)
     aux["correction_penalty"] = penalty
     total = total + _weighted(h.correction_loss, penalty)
-    if not (isinstance(h.correction_loss_actor, int | float) and h.correction_loss_actor == 0):
+    if not _is_zero(h.correction_loss_actor):  # its second QP pass only where it is used
         fixed = _actor_penalty(c, h, agent, mu, mb, env_params_mb)
         total = total + h.correction_loss_actor * fixed
     return total, aux
