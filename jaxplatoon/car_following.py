@@ -8,14 +8,19 @@ one value per vehicle (heterogeneous drivers) and a batch of platoons may be vma
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-if TYPE_CHECKING:
-    from jaxplatoon.config import HeterogeneityConfig, IDMConfig, OVMConfig, PlatoonConfig
+from jaxplatoon.config import (
+    CAR_FOLLOWING,
+    HeterogeneityConfig,
+    IDMConfig,
+    OVMConfig,
+    PlatoonConfig,
+)
 
 
 @struct.dataclass
@@ -132,6 +137,8 @@ MODELS: dict[str, CarFollowingModel] = {
         accel=idm, from_config=lambda config, n: idm_params(config.idm, n), sample=None
     ),
 }
+if {n: m.sample is not None for n, m in MODELS.items()} != CAR_FOLLOWING:
+    raise ImportError("car_following.MODELS disagrees with config.CAR_FOLLOWING")
 
 
 def car_following(model: str, s, v, v_prev, params) -> jax.Array:

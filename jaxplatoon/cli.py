@@ -244,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _reproduce(args) -> int:
     import dataclasses
 
-    from jaxplatoon.reproduce import FULL, SMOKE, reproduce
+    from jaxplatoon.paper import FULL, SMOKE, reproduce
 
     rc = SMOKE if args.smoke else FULL
     if args.seeds is not None:
@@ -272,10 +272,18 @@ def _error(message: str) -> int:
 
 
 def _print_progress(update: int, row: dict) -> None:
-    ret = "        -" if row["mean_return"] is None else f"{row['mean_return']:9.1f}"
+    """One line per chunk (:func:`jaxplatoon.ppo.loop.progress_row`); with several members
+    the return is their mean and the best one's, the rates are over all of them."""
+
+    def num(x, fmt="9.1f"):
+        return f"{'-':>9}" if x is None else format(x, fmt)
+
+    ret = f"return {num(row['mean_return'])}"
+    if row["members"] > 1:
+        ret = f"return mean {num(row['mean_return'])} best {num(row['best_return'])}"
     print(
         f"update {update:4d}/{row['num_updates']}  steps {row['env_steps']:8d}  "
-        f"episodes {row['episodes']:5d}  return {ret}  "
+        f"episodes {row['episodes']:5d}  {ret}  "
         f"collisions {row['collisions']:3d}  infeasible {row['infeasible']:3d}  "
         f"{row['steps_per_s_chunk']:8.0f} steps/s (chunk)  "
         f"{row['steps_per_s_run']:8.0f} steps/s (run)",
@@ -313,6 +321,7 @@ def _mesh(args, make):
 
 def _train(args) -> int:
     from jaxplatoon.ppo.run import train_run
+    from jaxplatoon.runs import finish_run
 
     try:
         cfg = _config(args)
@@ -339,6 +348,7 @@ def _train(args) -> int:
             seed=args.seed,
             progress=_print_progress,
             report=lambda s: print(s, flush=True),
+            finish=finish_run,
             mesh=mesh,
         )
     except ValueError as err:
@@ -367,6 +377,7 @@ def _parse_grid(items) -> tuple:
 def _sweep(args) -> int:
     from jaxplatoon.ppo.sharding import member_mesh
     from jaxplatoon.ppo.sweep import Sweep, sweep_run
+    from jaxplatoon.runs import finish_run
 
     if args.seeds < 1:
         return _error(f"--seeds must be >= 1, got {args.seeds}")
@@ -391,18 +402,14 @@ def _sweep(args) -> int:
     mesh = _mesh(args, member_mesh)
     print("compiling (the first chunk includes jit compilation) ...", flush=True)
 
-    def progress(update, row):
-        ret = "-" if row["mean_return"] is None else f"{row['mean_return']:.1f}"
-        best = "-" if row["best_return"] is None else f"{row['best_return']:.1f}"
-        print(
-            f"update {update:4d}/{row['num_updates']}  return mean {ret} best {best}  "
-            f"collisions {row['collisions']:4d}  {row['steps_per_s']:9.0f} steps/s (all members)",
-            flush=True,
-        )
-
     try:
         sweep_run(
-            sweep, run_dir, progress=progress, report=lambda m: print(m, flush=True), mesh=mesh
+            sweep,
+            run_dir,
+            progress=_print_progress,
+            report=lambda m: print(m, flush=True),
+            finish=finish_run,
+            mesh=mesh,
         )
     except ValueError as err:
         return _error(str(err))

@@ -151,6 +151,12 @@ REWARD_PRESETS = {
 }
 
 
+# The human driver models (jaxplatoon.car_following.MODELS, keyed by these names), each
+# with whether it has heterogeneity ranges to sample drivers from. The config names them
+# so it needs nothing above it; car_following checks at import that its registry agrees.
+CAR_FOLLOWING = {"ovm": True, "idm": False}
+
+
 @dataclass(frozen=True)
 class PlatoonConfig:
     """The platoon, its drivers and the training scenario.
@@ -198,11 +204,9 @@ class PlatoonConfig:
         require(self.a_min < self.a_max, self, "a_min", f"< a_max = {self.a_max}")
         require(self.a_min < 0, self, "a_min", "< 0")
         require(self.tau > 0, self, "tau", "> 0")
-        from jaxplatoon.car_following import MODELS
-
-        require(self.model in MODELS, self, "model", f"one of {tuple(MODELS)}")
+        require(self.model in CAR_FOLLOWING, self, "model", f"one of {tuple(CAR_FOLLOWING)}")
         require(
-            not self.heterogeneous or MODELS[self.model].sample is not None,
+            not self.heterogeneous or CAR_FOLLOWING[self.model],
             self,
             "heterogeneous",
             f"False for model {self.model!r} (it has no heterogeneity ranges)",

@@ -1,6 +1,10 @@
-"""CAV controllers behind one interface.
+"""CAV controllers: one table of the paper's controllers, and one policy interface.
 
-A controller is ``policy(key, obs, state, params) -> (u, extras)``: the CAV's commanded
+:data:`CONTROLLERS` is the table every part reads (the trainer, the CLI, the reproduction
+and the figures): per name, its label, whether PPO trains it, whether its actions pass the
+safety layer and with which HDV model by default. A new controller is a row here.
+
+A policy is ``policy(key, obs, state, params) -> (u, extras)``: the CAV's commanded
 acceleration (m/s^2, scalar) and a dict of scalar diagnostics (possibly empty). A plain
 JAX callable ``obs -> u`` is wrapped into that form by :func:`as_policy`.
 """
@@ -8,6 +12,7 @@ JAX callable ``obs -> u`` is wrapped into that form by :func:`as_policy`.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,13 +37,37 @@ def zero_accel(key, obs, state, params):
     return jnp.float32(0.0), {}
 
 
-BUILTIN: dict[str, Policy] = {"car_following": car_following, "zero": zero_accel}
+class Controller(NamedTuple):
+    """A row of :data:`CONTROLLERS`."""
 
-# The controllers PPO trains (paper Sec. "Simulation Results"): without a safety layer,
-# with it and the nominal HDV model ("without SI"), and with it and online learned SI.
-LEARNING_CONTROLLERS = ("ppo", "safe_rl", "safe_rl_si")
-# The paper's four controllers.
-CONTROLLERS = ("car_following", *LEARNING_CONTROLLERS)
+    label: str  # in figures and tables
+    trained: bool  # PPO trains it (else ``policy`` drives)
+    layer: bool = False  # its actions pass the CBF-QP safety layer
+    estimator: str = "nominal"  # the HDV model in the layer's CBFs by default
+    policy: Policy | None = None  # the fixed policy of an untrained controller
+
+
+# The paper's four controllers (Sec. "Simulation Results"): the car-following CAV, PPO
+# without a safety layer, with it and the nominal HDV model ("without SI"), and with it and
+# online learned SI; then a trivial reference.
+CONTROLLERS: dict[str, Controller] = {
+    "car_following": Controller("car-following", False, policy=car_following),
+    "ppo": Controller("PPO (no safety layer)", True),
+    "safe_rl": Controller("safe RL without SI", True, layer=True),
+    "safe_rl_si": Controller("safe RL with SI", True, layer=True, estimator="learned"),
+    "zero": Controller("u = 0", False, policy=zero_accel),
+}
+PAPER_CONTROLLERS = ("car_following", "ppo", "safe_rl", "safe_rl_si")
+LEARNING_CONTROLLERS = tuple(n for n, c in CONTROLLERS.items() if c.trained)
+BUILTIN: dict[str, Policy] = {n: c.policy for n, c in CONTROLLERS.items() if not c.trained}
+
+
+def make(name: str) -> Controller:
+    """The row of :data:`CONTROLLERS` called ``name``."""
+    try:
+        return CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"controller must be one of {tuple(CONTROLLERS)}, got {name!r}") from None
 
 
 def as_policy(controller) -> Policy:

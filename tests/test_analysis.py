@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 import jaxplatoon as jp
-from jaxplatoon import ablation, analysis, reproduce
+from jaxplatoon import analysis
+from jaxplatoon.paper import ablation, claims
+from jaxplatoon.paper import pipeline as reproduce
 
 
 def test_safety_region_agrees_with_the_cells_run_one_by_one():
@@ -78,7 +80,7 @@ def test_mean_ci_is_the_student_t_interval():
 def test_the_report_refuses_incomplete_inputs_and_writes_nothing(tmp_path):
     with pytest.raises(ValueError, match="lacks \\['machine'"):
         reproduce.write_report({}, tmp_path)
-    partial = {k: {} for k in reproduce.REQUIRED}
+    partial = {k: {} for k in claims.REQUIRED}
     with pytest.raises(ValueError, match="curves lack 'ppo'"):
         reproduce.write_report(partial, tmp_path)
     assert not (tmp_path / "REPORT.md").exists()
@@ -103,9 +105,9 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
     }
     for name in figures:
         assert (tmp_path / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
-    assert set(json.loads((tmp_path / "metrics.json").read_text())) >= set(reproduce.REQUIRED)
+    assert set(json.loads((tmp_path / "metrics.json").read_text())) >= set(claims.REQUIRED)
     report = (tmp_path / "REPORT.md").read_text()
-    rows = reproduce.claims(metrics)
+    rows = claims.table(metrics)
     assert len(rows) == 9 and all(r["holds"] in ("yes", "no", "direction only") for r in rows)
     for r in rows:
         assert r["claim"] in report
@@ -129,13 +131,13 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
         np.testing.assert_array_equal(ret, metrics["curves"][name]["mean_return"])
         assert jax.tree.leaves(runner.agent)[0].shape[0] == rc.seeds
     assert sum("reusing the complete run" in line for line in log) == 3
-    assert not any("update" in line for line in log)
-    # a run that cannot be trusted (damaged config) is set aside, kept, and trained again
-    (tmp_path / "runs" / "ppo" / "config.json").write_text("{damaged")
+    assert not any("update" in line and "steps/s" in line for line in log)
+    # a run that cannot be trusted (damaged spec) is set aside, kept, and trained again
+    (tmp_path / "runs" / "ppo" / "sweep.json").write_text("{damaged")
     log.clear()
     ppo_dir = tmp_path / "runs" / "ppo"
     reproduce._train_one(rc.train.replace(controller="ppo"), rc.seeds, ppo_dir, log.append)
     aside = list((tmp_path / "runs").glob("ppo.superseded-*"))
-    assert len(aside) == 1 and (aside[0] / "metrics.npz").exists(), log
-    assert any("not valid JSON" in line and "moved it to" in line for line in log), log
+    assert len(aside) == 1 and (aside[0] / "metrics.jsonl").exists(), log
+    assert any("unreadable sweep.json" in line and "moved it to" in line for line in log), log
     assert (ppo_dir / "status.json").exists() and any("update 6/6" in line for line in log)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxplatoon as jp
-from jaxplatoon import ablation, cbf, env, safety
+from jaxplatoon import cbf, env, safety
 from jaxplatoon.config import (
     REWARD_PRESETS,
     PlatoonConfig,
@@ -16,6 +16,7 @@ from jaxplatoon.config import (
     config_from_dict,
     config_to_dict,
 )
+from jaxplatoon.paper import ablation
 from jaxplatoon.ppo import TrainConfig
 from jaxplatoon.ppo import train as ppo_train
 from jaxplatoon.ppo.sweep import Sweep, make_sweep_trainer, member_hyper

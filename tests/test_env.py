@@ -413,7 +413,9 @@ def test_rollout_metrics_on_a_hand_built_trajectory():
 def test_the_case_studies_are_defined_once_and_titled_from_their_fields():
     """The evaluation's scenario titles (the keys of eval.json) are computed from the one
     definition of the case studies, and read as the paper's S1 and S2 cases."""
-    from jaxplatoon import ablation, evaluation, reproduce, scenarios
+    from jaxplatoon import evaluation, scenarios
+    from jaxplatoon.paper import ablation
+    from jaxplatoon.paper import pipeline as reproduce
 
     keys = list(scenarios.case_studies())
     assert list(reproduce.CASES) == list(ablation.CASES) == keys

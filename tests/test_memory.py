@@ -59,5 +59,5 @@ def test_a_run_that_cannot_fit_fails_before_it_starts_with_the_estimate(
     # with the memory there, the same run reports its estimate and trains
     monkeypatch.setattr(memory, "available_bytes", lambda device=None: 2**40)
     log = []
-    _, rows = train_run(CFG, tmp_path / "run", report=log.append, evaluate_at_end=False)
+    _, rows = train_run(CFG, tmp_path / "run", report=log.append)
     assert len(rows) == 2 and any(line.startswith("memory: an estimated") for line in log)

@@ -241,9 +241,7 @@ def test_a_short_last_chunk_reuses_the_compiled_chunk():
 
 def test_resume_equals_uninterrupted(tmp_path):
     cfg = SMALL.replace(total_timesteps=16 * 64 * 6)
-    full, rows_full = train_run(
-        cfg, tmp_path / "full", seed=7, report=lambda s: None, evaluate_at_end=False
-    )
+    full, rows_full = train_run(cfg, tmp_path / "full", seed=7, report=lambda s: None)
     # interrupted after 2 updates (one checkpoint), then started again
     _, rows_part = train_run(
         cfg,
@@ -251,13 +249,10 @@ def test_resume_equals_uninterrupted(tmp_path):
         seed=7,
         report=lambda s: None,
         stop_after_updates=2,
-        evaluate_at_end=False,
     )
     assert len(rows_part) == 2
     assert not (tmp_path / "part" / "status.json").exists()
-    resumed, rows = train_run(
-        cfg, tmp_path / "part", seed=7, report=lambda s: None, evaluate_at_end=False
-    )
+    resumed, rows = train_run(cfg, tmp_path / "part", seed=7, report=lambda s: None)
     assert _leaves_equal(full.agent, resumed.agent)
     assert _leaves_equal(full.si_state, resumed.si_state)
     assert rows == rows_full
@@ -277,9 +272,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     said = []
     _, older = load_run(tmp_path / "part", report=said.append)
     assert int(older.update) == 4 and any(str(newest) in m for m in said), said
-    resumed, rows = train_run(
-        cfg, tmp_path / "part", seed=7, report=said.append, evaluate_at_end=False
-    )
+    resumed, rows = train_run(cfg, tmp_path / "part", seed=7, report=said.append)
     assert _leaves_equal(full.agent, resumed.agent) and rows == rows_full
     aside = list((tmp_path / "part" / "damaged_checkpoints").iterdir())
     assert len(aside) == 1 and len([f for f in aside[0].rglob("*") if f.is_file()]) == len(damaged)

@@ -26,7 +26,7 @@ SCRIPT = textwrap.dedent(
     # from the split state; the per-platoon state stays split over both devices
     import tempfile
     from jaxplatoon.ppo.run import train_run
-    quiet = dict(report=lambda s: None, evaluate_at_end=False)
+    quiet = dict(report=lambda s: None)
     r1, rows = train_run(cfg, tempfile.mkdtemp(), **quiet)
     d = tempfile.mkdtemp()
     r2, rows_sharded = train_run(cfg, d, mesh=platoon_mesh(), **quiet)
@@ -109,8 +109,7 @@ MULTI = textwrap.dedent(
     from jaxplatoon.ppo.sharding import platoon_mesh
     cfg = TrainConfig(controller="ppo", num_envs=4, num_steps=32, total_timesteps=256,
                       update_epochs=1, num_minibatches=2, updates_per_chunk=1)
-    train_run(cfg, sys.argv[3], mesh=platoon_mesh(), report=lambda s: None,
-              evaluate_at_end=False)
+    train_run(cfg, sys.argv[3], mesh=platoon_mesh(), report=lambda s: None)
     print("PROCESS OK", jax.process_index())
     """
 )
@@ -155,7 +154,7 @@ def test_two_processes_train_one_run_equal_to_one_process(tmp_path):
         num_minibatches=2,
         updates_per_chunk=1,
     )
-    one, rows = train_run(cfg, tmp_path / "one", report=lambda s: None, evaluate_at_end=False)
+    one, rows = train_run(cfg, tmp_path / "one", report=lambda s: None)
     two = [json.loads(line) for line in (run / "metrics.jsonl").open()]
     assert len(two) == len(rows) == 2
     for a, b in zip(rows, two, strict=True):

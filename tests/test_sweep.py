@@ -51,7 +51,7 @@ def test_a_sweep_resumed_through_the_cli_trains_each_member_as_its_own_config(
     members = sweep.members()
     assert len(members) == 8 and [m["seed"] for m in members[:2]] == [0, 1]
     monkeypatch.chdir(tmp_path)
-    _, part, none = sweep_run(sweep, "s", stop_after_updates=1, evaluate_at_end=False, **QUIET)
+    _, part, none = sweep_run(sweep, "s", stop_after_updates=1, **QUIET)
     assert none is None and len(part) == 1 and not (tmp_path / "s" / "status.json").exists()
     args = ["sweep", "--controller", "safe_rl", "--qp", "exact", "--total-timesteps", "256"]
     args += ["--num-envs", "4", "--num-steps", "32", "--update-epochs", "1"]

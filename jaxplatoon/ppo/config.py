@@ -5,13 +5,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from jaxplatoon import controllers
 from jaxplatoon.config import PlatoonConfig, require
 from jaxplatoon.controllers import LEARNING_CONTROLLERS
 from jaxplatoon.safety import FILTER_METHODS
 from jaxplatoon.si import ESTIMATORS
 from jaxplatoon.si.learned import LearnedSIConfig
-
-DEFAULT_ESTIMATOR = {"ppo": "nominal", "safe_rl": "nominal", "safe_rl_si": "learned"}
 
 # How PPO is coupled to the safety layer (see jaxplatoon.ppo.train for each one's update):
 # - "consistent": store the sample a ~ N(mu_s, sigma) and its log-prob; the update scores
@@ -141,7 +140,12 @@ class TrainConfig:
 
     @property
     def estimator_kind(self) -> str:
-        return self.estimator or DEFAULT_ESTIMATOR[self.controller]
+        return self.estimator or controllers.make(self.controller).estimator
+
+    @property
+    def has_layer(self) -> bool:
+        """Whether the controller's actions pass the safety layer."""
+        return controllers.make(self.controller).layer
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)

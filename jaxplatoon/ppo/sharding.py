@@ -69,6 +69,7 @@ def runner_shardings(config: TrainConfig, mesh: Mesh, runner: RunnerState) -> Ru
         key=whole,
         ep_return=split,
         update=whole,
+        hyper=on(runner.hyper, False),
     )
 
 

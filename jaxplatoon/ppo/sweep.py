@@ -34,21 +34,19 @@ import itertools
 import json
 import math
 import shutil
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxplatoon.config import config_from_dict, config_to_dict
 from jaxplatoon.io import atomic_write_text, markdown_table
-from jaxplatoon.ppo.checkpoint import Checkpoints, saved_steps, write_config
+from jaxplatoon.ppo.checkpoint import Checkpoints, write_config
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.memory import preflight
-from jaxplatoon.ppo.run import restore_or_init
-from jaxplatoon.ppo.sharding import abstract_on, member_sharding
-from jaxplatoon.ppo.train import Hyper, hyper, make_chunk, make_trainer
+from jaxplatoon.ppo.loop import BATCHINGS, member_job, run_loop
+from jaxplatoon.ppo.run import write_status
+from jaxplatoon.ppo.sharding import member_sharding
+from jaxplatoon.ppo.train import Hyper, hyper, make_trainer
 
 # the TrainConfig values a sweep may vary (each becomes Hyper data, see member_hyper);
 # ``coupling`` takes names (COUPLINGS), the others numbers
@@ -97,8 +95,13 @@ class Sweep:
     # instead of a grid, an explicit list of points: (((name, value), ...), ...), e.g. the
     # variants of an ablation that are no product (a coupling with or without a weight)
     point_list: tuple = ()
+    # how the members are batched (jaxplatoon.ppo.loop.BATCHINGS): "vmap", the fastest, or
+    # "map", one after another, each member then bit for bit its own `train --seed`
+    batching: str = "vmap"
 
     def __post_init__(self):
+        if self.batching not in BATCHINGS:
+            raise ValueError(f"batching must be one of {BATCHINGS}, got {self.batching!r}")
         if self.grid and self.point_list:
             raise ValueError("a sweep takes a grid or a point list, not both")
         named = [n for n, _ in self.grid] + [n for p in self.point_list for n, _ in p]
@@ -159,18 +162,22 @@ class Sweep:
         }
         if self.point_list:
             doc["points"] = [[[n, v] for n, v in p] for p in self.point_list]
+        if self.batching != "vmap":
+            doc["batching"] = self.batching
         return doc
 
     @classmethod
     def from_dict(cls, doc, where: str = "sweep") -> Sweep:
-        keys = {"base", "grid", "seeds"}
-        if not isinstance(doc, dict) or not keys <= set(doc) <= keys | {"points"}:
-            raise ValueError(f"{where}: expected the keys 'base', 'grid', 'seeds' (and 'points')")
+        keys, optional = {"base", "grid", "seeds"}, {"points", "batching"}
+        if not isinstance(doc, dict) or not keys <= set(doc) <= keys | optional:
+            raise ValueError(
+                f"{where}: expected the keys 'base', 'grid', 'seeds' (and 'points', 'batching')"
+            )
         base = config_from_dict(TrainConfig, doc["base"], where=where)
         try:
             points = tuple(tuple((n, v) for n, v in p) for p in doc.get("points", ()))
             grid = tuple((n, tuple(vs)) for n, vs in doc["grid"])
-            return cls(base, grid, tuple(doc["seeds"]), points)
+            return cls(base, grid, tuple(doc["seeds"]), points, doc.get("batching", "vmap"))
         except (TypeError, ValueError) as err:
             raise ValueError(f"{where}: {err}") from None
 
@@ -197,22 +204,30 @@ def member_hyper(sweep: Sweep) -> tuple[Hyper, Hyper]:
     return Hyper(**values), Hyper(**axes)
 
 
-def make_sweep_trainer(sweep: Sweep):
-    """``(init() -> runner, update(runner) -> (runner, metrics))`` over every member at once:
-    the trainer's ``init`` and ``update`` vmapped over the members' keys and
-    :func:`member_hyper`. Every leaf of the runner and the metrics has a leading member axis."""
+def sweep_job(sweep: Sweep, write_spec=lambda d: None, mesh=None):
+    """The :class:`~jaxplatoon.ppo.loop.Job` that trains every member of ``sweep`` at once:
+    the trainer's ``init`` and ``update`` over the members' keys and :func:`member_hyper`,
+    batched by ``sweep.batching``. Every leaf of the runner and the metrics has a leading
+    member axis."""
     init, update = make_trainer(sweep.base)
     h, axes = member_hyper(sweep)
-    seeds = [m["seed"] for m in sweep.members()]
+    members = sweep.members()
+    keys = jnp.stack([jax.random.key(m["seed"]) for m in members])
+    return member_job(
+        sweep.base, init, update, keys, h, axes,
+        batching=sweep.batching,
+        what=f"a sweep of {len(members)} members on {sweep.base.num_envs} platoons each",
+        write_spec=write_spec,
+        shardings=lambda abstract, mesh: member_sharding(abstract, mesh),
+        mesh=mesh,
+    )  # fmt: skip
 
-    def init_all():
-        keys = jnp.stack([jax.random.key(s) for s in seeds])
-        return jax.vmap(init, in_axes=(0, axes))(keys, h)
 
-    def update_all(runner):
-        return jax.vmap(update, in_axes=(0, axes))(runner, h)
-
-    return init_all, update_all
+def make_sweep_trainer(sweep: Sweep):
+    """``(init() -> runner, update(runner) -> (runner, metrics))`` over every member at once
+    (:func:`sweep_job`)."""
+    job = sweep_job(sweep)
+    return job.init, job.update
 
 
 def summarize(sweep: Sweep, rows: list[dict]) -> list[dict]:
@@ -290,11 +305,9 @@ def _member(tree, j: int):
     return jax.tree.map(lambda x: x[j], tree)
 
 
-def _write_best(sweep: Sweep, runner, rows, entry, run_dir: Path, evaluate: bool, report):
+def _write_best(sweep: Sweep, runner, rows, entry, run_dir: Path, finish, report):
     """``run_dir/best``: the best member as a run directory of its own, built beside it and
     then renamed into place (a rerun replaces it with the same content)."""
-    from jaxplatoon.ppo.run import finish_run
-
     j = entry["member"]
     cfg = member_config(sweep.base, {n: entry[n] for n in sweep.names if n in entry})
     member_rows = [{k: (v[j] if isinstance(v, list) else v) for k, v in r.items()} for r in rows]
@@ -303,10 +316,11 @@ def _write_best(sweep: Sweep, runner, rows, entry, run_dir: Path, evaluate: bool
     tmp.mkdir()
     write_config(tmp, cfg, entry["seed"])
     atomic_write_text(tmp / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in member_rows))
-    member_runner = _member(runner, j)
+    member_runner = _member(runner, j)._replace(hyper={})  # its config holds its values
     Checkpoints(tmp / "checkpoints").save(len(rows), member_runner)
-    if evaluate:
-        finish_run(cfg, member_runner, member_rows, tmp, report=report)
+    if finish is not None:
+        finish(cfg, member_runner, member_rows, tmp, report)
+    write_status(tmp, cfg, len(rows))
     best = run_dir / "best"
     if best.exists():
         shutil.rmtree(best)
@@ -320,19 +334,19 @@ def sweep_run(
     progress=None,
     report=print,
     stop_after_updates: int | None = None,
-    evaluate_at_end: bool = True,
+    finish=None,
     mesh=None,
 ):
     """Train (or resume) every member of ``sweep`` into ``run_dir``; returns
     ``(runner, metrics_rows, summary)``, ``runner`` stacked over the members.
 
     Args:
-      progress: ``progress(update, row)`` after every chunk; ``row`` has num_updates,
-        env_steps (per member), members, mean_return (mean over members), best_return,
-        collisions (all members, this chunk) and steps_per_s (all members).
+      progress: ``progress(update, row)`` after every chunk, ``row`` from
+        :func:`jaxplatoon.ppo.loop.progress_row` (returns over the members: their mean
+        and the best).
       report: ``report(message)`` for events (resume, damaged checkpoints, the summary).
       stop_after_updates: end early, leaving a resumable directory.
-      evaluate_at_end: evaluate the best member (``best/eval.md``) before marking it done.
+      finish: as :func:`~jaxplatoon.ppo.run.train_run`'s, for the best member's ``best/``.
       mesh: a :func:`jaxplatoon.ppo.sharding.member_mesh` to split the members over its
         devices; the number of members must split evenly.
     """
@@ -352,77 +366,37 @@ def sweep_run(
         if old != sweep:
             raise ValueError(f"{run_dir} holds a different sweep; choose another --run-dir")
     members = sweep.members()
-    config = sweep.base
-    init, update = make_sweep_trainer(sweep)
-    run_chunk = jax.jit(make_chunk(update, config.updates_per_chunk))
-    abstract = jax.eval_shape(init)
-    if max(saved_steps(run_dir / "checkpoints"), default=0) < config.num_updates:
-        placed = abstract  # checked before anything is allocated or written
-        if mesh is not None:
-            placed = abstract_on(abstract, member_sharding(abstract, mesh))
-        what = f"a sweep of {len(members)} members on {config.num_envs} platoons each"
-        preflight(run_chunk, placed, config.updates_per_chunk, what, report, mesh)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if fresh:
-        atomic_write_text(spec_path, json.dumps(sweep.to_dict(), indent=2))
-    atomic_write_text(run_dir / "members.json", json.dumps(members, indent=2))
-    ckpts = Checkpoints(run_dir / "checkpoints")
-    metrics_path = run_dir / "metrics.jsonl"
-    done, runner, rows = restore_or_init(
-        ckpts, abstract, init, metrics_path, config.num_updates, report
-    )
-    if mesh is not None:
-        from jaxplatoon.ppo.sharding import shard_members
 
-        runner = shard_members(runner, mesh)
+    def write_spec(d):
+        if fresh:
+            atomic_write_text(spec_path, json.dumps(sweep.to_dict(), indent=2))
+        atomic_write_text(d / "members.json", json.dumps(members, indent=2))
 
-    total, t_start = config.num_updates, time.perf_counter()
-    while done < total:
-        if stop_after_updates is not None and done >= stop_after_updates:
-            return runner, rows, None
-        n = min(config.updates_per_chunk, total - done)
-        t0 = time.perf_counter()
-        runner, m = run_chunk(runner, n)
-        m = jax.device_get(m)  # leaves (size, members); rows n onwards unused
-        dt = time.perf_counter() - t0
-        new = [{k: np.asarray(v[i]).tolist() for k, v in m.items()} for i in range(n)]
-        for r in new:
-            r["update"] = int(r["update"][0])
-        rows += new
-        done += n
-        atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
-        ckpts.save(done, runner)
-        if progress is not None:
-            eps = np.sum([r["episodes"] for r in new], axis=0)
-            ret = np.sum([np.multiply(r["mean_return"], r["episodes"]) for r in new], axis=0)
-            ret = np.where(eps > 0, ret / np.maximum(eps, 1), np.nan)
-            progress(
-                done,
-                {
-                    "num_updates": total,
-                    "env_steps": done * config.batch_size,
-                    "members": len(members),
-                    "mean_return": float(np.nanmean(ret)) if np.any(eps > 0) else None,
-                    "best_return": float(np.nanmax(ret)) if np.any(eps > 0) else None,
-                    "collisions": int(sum(np.sum(r["collisions"]) for r in new)),
-                    "steps_per_s": n * config.batch_size * len(members) / dt,
-                    "elapsed_s": time.perf_counter() - t_start,
-                },
-            )
+    job = sweep_job(sweep, write_spec, mesh)
+    runner, rows, seconds = run_loop(
+        job, run_dir, progress=progress, report=report,
+        stop_after_updates=stop_after_updates, mesh=mesh,
+    )  # fmt: skip
+    if len(rows) < sweep.base.num_updates:
+        return runner, rows, None
+    status = run_dir / "status.json"  # a rerun of a complete sweep keeps its training time
+    if status.exists():
+        seconds += json.loads(status.read_text()).get("wall_s") or 0.0
     summary = summarize(sweep, rows)
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     md = summary_markdown(sweep, summary, len(rows))
     atomic_write_text(run_dir / "summary.md", md)
     report(md)
-    _write_best(sweep, runner, rows, summary[0], run_dir, evaluate_at_end, report)
+    _write_best(sweep, runner, rows, summary[0], run_dir, finish, report)
     atomic_write_text(
-        run_dir / "status.json",
+        status,
         json.dumps(
             {
                 "complete": True,
                 "updates": len(rows),
                 "members": len(members),
                 "best": summary[0]["member"],
+                "wall_s": seconds,
             },
             indent=2,
         ),

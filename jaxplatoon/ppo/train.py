@@ -70,21 +70,28 @@ class RunnerState(NamedTuple):
     key: jax.Array
     ep_return: jax.Array  # (num_envs,) running unscaled return
     update: jax.Array  # int32 updates done
+    # a sweep member's own Hyper values (arrays), the rest are the config's; {} in a
+    # single run (the learning rate is the optimiser's, in opt_state.hyperparams)
+    hyper: dict = {}
 
 
 class Hyper(NamedTuple):
     """The hyperparameters a sweep varies, held as data instead of static config fields.
 
-    :func:`hyper` gives a config's own values (Python floats, folded into the program as
-    before); :mod:`jaxplatoon.ppo.sweep` passes arrays with a leading member axis under
-    ``vmap``, so one compiled program trains every member. ``lr``, ``ent_coef``,
-    ``clip_eps`` and ``vf_coef`` act in each update, and so does ``slack_weight``, the
-    safety layer's follower slack penalty b_j; ``init_log_std`` and the initial CBF gains
-    ``init_k_cbf`` (CAV and followers) and ``init_k_feas`` at initialisation; ``tau``, the
-    CBFs' time headway, is written into the runner's ``EnvParams`` at initialisation.
-    ``store_executed`` (1 for the ``authors`` coupling, else 0), ``correction_loss`` and
-    ``correction_reward`` (the penalty weights of ``mean_penalty`` and ``reward_penalty``)
-    are :func:`coupling_values` of the config's coupling, so one program can train members
+    :func:`hyper` gives a config's own values (Python floats, folded into the program);
+    :mod:`jaxplatoon.ppo.sweep` passes arrays with a leading member axis to ``init``,
+    which keeps them in the runner state, as optax's ``inject_hyperparams`` keeps a
+    learning rate in the optimiser state (the learning rate is kept exactly there): one
+    compiled program trains every member, and :class:`Components` are built once.
+
+    ``lr``, ``ent_coef``, ``clip_eps`` and ``vf_coef`` act in each update, and so does
+    ``slack_weight``, the safety layer's follower slack penalty b_j; ``init_log_std`` and
+    the initial CBF gains ``init_k_cbf`` (CAV and followers) and ``init_k_feas`` at
+    initialisation; ``tau``, the CBFs' time headway, is written into the runner's
+    ``EnvParams`` at initialisation. ``store_executed`` (1 for the ``authors`` coupling,
+    else 0), ``correction_loss``, ``correction_loss_actor`` and ``correction_reward``
+    (the penalty weights) are :func:`coupling_values` of the config's coupling, so one
+    program can train members
     with different couplings.
     """
 
@@ -139,7 +146,7 @@ def _weighted(weight, x):
 def hyper(config: TrainConfig) -> Hyper:
     """The config's own :class:`Hyper` values."""
     # PPO has no safety layer to couple to: its update is always the consistent one
-    coupling = "consistent" if config.controller == "ppo" else config.coupling
+    coupling = config.coupling if config.has_layer else "consistent"
     return Hyper(
         **coupling_values(coupling, config.correction_weight),
         lr=config.lr,
@@ -159,34 +166,58 @@ class Components(NamedTuple):
 
     ``safe_action`` is :func:`jaxplatoon.safety.make_safe_action`'s choice (the safety layer
     with its QP method, or the identity filter for PPO without one), ``estimator`` the
-    :class:`jaxplatoon.si.Estimator` of the config's SI kind, ``tx`` the optimiser.
+    :class:`jaxplatoon.si.Estimator` of the config's SI kind, ``tx`` the optimiser (its
+    learning rate in its state) and ``hyper`` the config's own :class:`Hyper`.
     """
 
     config: TrainConfig
     safe_action: Callable
     estimator: si.Estimator
     tx: optax.GradientTransformation
+    hyper: Hyper
 
 
-def make_optimizer(config: TrainConfig, lr=None) -> optax.GradientTransformation:
-    """Adam with global-norm clipping; the learning rate (``config.lr`` unless ``lr``, which
-    may be traced, is given) anneals linearly per update."""
-    lr = config.lr if lr is None else lr
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """Adam with global-norm clipping; the learning rate anneals linearly per update from
+    its value in the optimiser's state (``inject_hyperparams``: ``config.lr``, or a sweep
+    member's own, set at ``init``)."""
     n_sgd = config.update_epochs * config.num_minibatches
 
-    def schedule(count):
-        frac = 1.0 - (count // n_sgd) / config.num_updates
-        return lr * frac
+    @optax.inject_hyperparams
+    def adam(learning_rate):
+        def schedule(count):
+            frac = 1.0 - (count // n_sgd) / config.num_updates
+            return learning_rate * frac
 
-    return optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm),
-        optax.adam(learning_rate=schedule if config.anneal_lr else lr, eps=1e-5),
-    )
+        return optax.chain(
+            optax.clip_by_global_norm(config.max_grad_norm),
+            optax.adam(learning_rate=schedule if config.anneal_lr else learning_rate, eps=1e-5),
+        )
+
+    return adam(learning_rate=config.lr)
+
+
+def _init_optimizer(tx, agent, lr):
+    """``tx``'s state for ``agent``, with the learning rate ``lr`` in it."""
+    state = tx.init(agent)
+    rate = jnp.asarray(lr, state.hyperparams["learning_rate"].dtype)
+    return state._replace(hyperparams={**state.hyperparams, "learning_rate": rate})
+
+
+def member_values(h: Hyper) -> dict:
+    """The fields of ``h`` a runner keeps: the traced (a sweep member's own) ones, but the
+    learning rate, which the optimiser's state holds."""
+    return {f: v for f, v in h._asdict().items() if f != "lr" and not isinstance(v, int | float)}
+
+
+def runner_hyper(c: Components, runner: RunnerState) -> Hyper:
+    """The :class:`Hyper` a runner trains with: the config's, with its own values."""
+    return c.hyper._replace(**runner.hyper)
 
 
 def components(config: TrainConfig) -> Components:
     """The safety layer, the estimator and the optimiser a config asks for."""
-    method = None if config.controller == "ppo" else config.qp_method
+    method = config.qp_method if config.has_layer else None
     pc = config.platoon
     estimator = si.make(
         config.estimator_kind,
@@ -200,7 +231,13 @@ def components(config: TrainConfig) -> Components:
         safety.make_safe_action(method, config.slack_weight),
         estimator,
         make_optimizer(config),
+        hyper(config),
     )
+
+
+def _layer(c: Components, h: Hyper):
+    """The safety layer with the follower slack weight of ``h``."""
+    return partial(c.safe_action, slack_weight=h.slack_weight)
 
 
 def _platoon_axis(c: Components):
@@ -271,9 +308,10 @@ def trained_policy(runner, config: TrainConfig):
 
 def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
     """Fresh networks at the initial CBF gains (the paper's {1, ..., 1, 10} by default),
-    reset platoons, a fresh estimator. ``h`` defaults to the config's :func:`hyper`."""
+    reset platoons, a fresh estimator. ``h`` defaults to the config's :func:`hyper`; its
+    traced values (a sweep member's) are kept in the runner (:func:`member_values`)."""
     config, pc, B = c.config, c.config.platoon, c.config.num_envs
-    h = hyper(config) if h is None else h
+    h = c.hyper if h is None else h
     k_env, k_actor, k_critic, k_si, k_reset, key = jax.random.split(key, 6)
     env_params = make_env_params(config, k_env)
     if h.tau is not pc.tau:  # a swept headway (traced): the CBFs of every platoon use it
@@ -290,7 +328,7 @@ def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
     )
     return RunnerState(
         agent=agent,
-        opt_state=c.tx.init(agent),
+        opt_state=_init_optimizer(c.tx, agent, h.lr),
         env_params=env_params,
         env_state=env_state,
         obs=obs,
@@ -298,18 +336,19 @@ def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
         key=key,
         ep_return=jnp.zeros((B,)),
         update=jnp.int32(0),
+        hyper=member_values(h),
     )
 
 
 def env_step(
-    c: Components, runner: RunnerState, key, env_params=None, h: Hyper | None = None
+    c: Components, runner: RunnerState, key, env_params=None
 ) -> tuple[RunnerState, Transition]:
     """One step of every platoon: act through the layer, step, identify online, store.
 
     ``env_params`` defaults to ``runner.env_params``. :func:`update` passes them in
     explicitly, so the rollout scan holds them as a loop constant rather than as carried
-    state (XLA can then hoist work on them out of the loop). ``h`` (default: the config's
-    :func:`hyper`) gives the coupling: what is stored for the update and the reward
+    state (XLA can then hoist work on them out of the loop). The runner's
+    :func:`runner_hyper` gives the coupling: what is stored for the update and the reward
     penalty.
     """
     config, B, p_axis = c.config, c.config.num_envs, _platoon_axis(c)
@@ -318,17 +357,17 @@ def env_step(
     k_act, k_env, k_si = jax.random.split(key, 3)
     sigma = jnp.exp(agent["log_std"])
     frozen = jax.lax.stop_gradient(agent)
-
-    h = hyper(config) if h is None else h
+    h = runner_hyper(c, runner)
+    layer = _layer(c, h)
 
     def act(k, obs, state, ep, models):
         f_hat = c.estimator.predict(models, state, ep)
-        mu, mu_s = policy_mean(frozen, obs, state.s, state.v, f_hat, ep, c.safe_action)
+        mu, mu_s = policy_mean(frozen, obs, state.s, state.v, f_hat, ep, layer)
         a = mu_s + sigma * jax.random.normal(k, ())
         # the authors' code clips the sample to the actuator box before scoring it
         a = _where(h.store_executed, jnp.clip(a, ep.a_min, ep.a_max), a)
         logp = distrax.Normal(mu_s, sigma).log_prob(a)
-        u, info = c.safe_action(frozen["cbf"], a, state, f_hat, ep)  # executed: a second pass
+        u, info = layer(frozen["cbf"], a, state, f_hat, ep)  # executed: a second pass
         value = Critic().apply(agent["critic"], obs)
         stored = _where(h.store_executed, u, a)  # authors: the executed action, a's log-prob
         active = safety.active_rows(info)
@@ -386,7 +425,7 @@ def loss_fn(c: Components, h: Hyper, agent, mb: Transition, adv, targets, env_pa
     """The PPO loss of one minibatch, its mean actions recomputed through the layer."""
 
     def one(obs, s, v, f_hat, ep):
-        return policy_mean(agent, obs, s, v, f_hat, ep, c.safe_action)
+        return policy_mean(agent, obs, s, v, f_hat, ep, _layer(c, h))
 
     mu, mu_s = jax.vmap(one, in_axes=(0, 0, 0, 0, _platoon_axis(c)))(
         mb.obs, mb.s, mb.v, mb.f_hat, env_params_mb
@@ -428,7 +467,6 @@ def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key)
     shape (epochs, minibatches).
     """
     config = c.config
-    tx = make_optimizer(config, h.lr)  # c.tx, with the learning rate of h
     n = config.num_envs * config.num_steps
     env_idx = jnp.tile(jnp.arange(config.num_envs), config.num_steps)
 
@@ -444,7 +482,7 @@ def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key)
         (_, aux), grads = jax.value_and_grad(partial(loss_fn, c, h), has_aux=True)(
             agent, tr, a, tg, ep_mb
         )
-        updates, opt_state = tx.update(grads, opt_state, agent)
+        updates, opt_state = c.tx.update(grads, opt_state, agent)
         agent = optax.apply_updates(agent, updates)
         aux["grad_norm"] = optax.tree.norm(grads)
         return (agent, opt_state), aux
@@ -514,16 +552,15 @@ def update_metrics(c: Components, runner: RunnerState, traj: Transition, aux, ag
     }
 
 
-def update(c: Components, runner: RunnerState, h: Hyper | None = None):
+def update(c: Components, runner: RunnerState):
     """One PPO update: a rollout of ``num_steps``, GAE, then :func:`sgd_epochs`; returns
-    ``(runner, metrics)``. ``h`` defaults to the config's :func:`hyper`."""
-    h = hyper(c.config) if h is None else h
-    c = c._replace(safe_action=partial(c.safe_action, slack_weight=h.slack_weight))
+    ``(runner, metrics)``. The runner's :func:`runner_hyper` gives the hyperparameters."""
+    h = runner_hyper(c, runner)
     T, B = c.config.num_steps, c.config.num_envs
     key, k_roll, k_perm = jax.random.split(runner.key, 3)
     env_params = runner.env_params
     runner, traj = jax.lax.scan(
-        lambda r, k: env_step(c, r, k, env_params, h), runner, jax.random.split(k_roll, T)
+        lambda r, k: env_step(c, r, k, env_params), runner, jax.random.split(k_roll, T)
     )  # traj fields: (T, B, ...)
     adv, targets = gae(traj, c.config.gamma, c.config.gae_lambda)
     data = jax.tree.map(lambda x: x.reshape((T * B, *x.shape[2:])), (traj, adv, targets))
@@ -539,8 +576,8 @@ def make_trainer(config: TrainConfig):
     """Returns ``(init(key) -> RunnerState, update(runner) -> (runner, metrics))``.
 
     ``update`` is one PPO update (rollout, GAE, epochs of minibatch steps); ``train`` of
-    :func:`make_train` scans it ``num_updates`` times. Both are pure, and both take an
-    optional last argument, a :class:`Hyper` (default: the config's own values).
+    :func:`make_train` scans it ``num_updates`` times. Both are pure; ``init`` takes an
+    optional :class:`Hyper` (default: the config's own values), which the runner keeps.
     """
     c = components(config)
     return partial(init_runner, c), partial(update, c)

@@ -151,7 +151,7 @@ def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh
 
         def progress(done, row, what=name):
             report(
-                f"    {what}: update {done}/{row['num_updates']}, {row['steps_per_s']:,.0f} "
+                f"    {what}: update {done}/{row['num_updates']}, {row['steps_per_s_chunk']:,.0f} "
                 f"steps/s over {row['members']} members, {row['elapsed_s']:.0f} s"
             )
 
@@ -160,7 +160,6 @@ def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh
             out / name,
             progress=progress,
             report=lambda msg: None,
-            evaluate_at_end=False,
             mesh=None if mesh_for is None else mesh_for(members),
         )
         trained[(controller, reward, group)] = (sweep, runner, rows)

@@ -1,0 +1,446 @@
+"""``make reproduce``: train the paper's controllers over seeds, run every analysis, and
+write ``results/`` (figures, ``metrics.json``, ``REPORT.md``).
+
+Stages, each timed:
+1. **train**: PPO, safe RL and safe RL with SI, ``seeds`` seeds each as one sweep of
+   the seeds (seed i is ``train --seed i`` bit for bit), checkpointed chunk by chunk: a
+   killed reproduction resumes, and a complete run under ``results/runs/`` is reused.
+2. **analyses** (:mod:`jaxplatoon.analysis`): case studies (S1: HDV 1 / the head brakes;
+   S2: HDV 3 / HDV 4 surges), the S1 and S2 safety regions over every seed, training curves,
+   SI against RLS over seeds, and episode statistics on the training scenario with the
+   paper's, heterogeneous and IDM drivers.
+3. **report**: :func:`write_report` turns ``metrics.json`` into one row per claim of the
+   paper; it refuses to write a partial table.
+
+The case studies and safety regions use each controller's seed-0 policy for the figures
+and every seed for the numbers (mean and 95 % interval over seeds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxplatoon import analysis, env
+from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.controllers import as_policy
+from jaxplatoon.io import atomic_write_text, machine
+from jaxplatoon.paper import ablation
+from jaxplatoon.paper.claims import TRAINED
+from jaxplatoon.paper.report import STAT_KEYS, write_report
+from jaxplatoon.ppo.config import PRESETS, TrainConfig
+from jaxplatoon.ppo.train import PolicyParts, trained_policy
+from jaxplatoon.rollout import metrics as episode_metrics
+from jaxplatoon.rollout import rollout
+from jaxplatoon.scenarios import case_studies
+
+CASES = case_studies()  # an application module: arrays at import are fine here
+REGIONS = analysis.REGIONS
+POPULATIONS = {
+    "identical OVM": PlatoonConfig(),
+    "heterogeneous OVM": PlatoonConfig(heterogeneous=True),
+    "IDM": PlatoonConfig(model="idm"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceConfig:
+    """Budgets of one reproduction; :data:`FULL` is the paper's, :data:`SMOKE` a tiny one
+    that exercises every stage (the test suite runs it)."""
+
+    train: TrainConfig = PRESETS["paper"]
+    seeds: int = 5
+    magnitudes: tuple = tuple(analysis.REGION_MAGNITUDES)
+    durations: tuple = tuple(analysis.REGION_DURATIONS)
+    case_steps: int = 400
+    region_steps: int = 400
+    stats_episodes_per_seed: int = 200  # x seeds >= 1,000 episodes per controller
+    si_steps: int = 4000
+    si_platoons: int = 32
+    ablation: tuple = ablation.VARIANTS  # the coupling ablation's variants (() skips it)
+    smoke: bool = False
+
+
+FULL = ReproduceConfig()
+SMOKE = ReproduceConfig(
+    train=TrainConfig(
+        num_envs=4,
+        num_steps=100,
+        total_timesteps=4 * 100 * 6,  # 600 steps per platoon: every platoon ends an episode
+        update_epochs=1,
+        num_minibatches=2,
+        qp_method="exact",
+        updates_per_chunk=3,
+    ),
+    seeds=2,
+    magnitudes=(0.0, 3.0, 6.0),
+    durations=(0.0, 2.0, 4.0, 8.0),
+    case_steps=120,
+    region_steps=120,
+    stats_episodes_per_seed=4,
+    si_steps=30,
+    si_platoons=2,
+    ablation=ablation.SMOKE_VARIANTS,
+    smoke=True,
+)
+
+
+# ---- stage 1: training ----------------------------------------------------------------
+
+
+def _set_aside_stale(run_dir: Path, sweep, report) -> None:
+    """Move ``run_dir`` aside (kept, renamed) unless it holds ``sweep`` or nothing."""
+    from jaxplatoon.ppo.sweep import Sweep
+
+    if not run_dir.exists():
+        return
+    spec = run_dir / "sweep.json"
+    try:
+        why = "a different configuration"
+        if Sweep.from_dict(json.loads(spec.read_text()), where=str(spec)) == sweep:
+            return
+    except (OSError, ValueError) as err:
+        why = f"an unreadable sweep.json ({err})"
+    aside = run_dir.with_name(f"{run_dir.name}.superseded-{time.strftime('%Y%m%dT%H%M%S')}")
+    run_dir.rename(aside)
+    report(f"  {sweep.base.controller}: {run_dir} holds {why}; moved it to {aside}")
+
+
+def _per_seed_column(rows, key: str, seeds: int) -> np.ndarray:
+    """Metric ``key`` of a sweep's rows as a (seeds, updates, ...) array."""
+    column = np.asarray([r[key] for r in rows])  # (updates, seeds, ...), or (updates,)
+    if column.ndim == 1:  # the update number, one for all members
+        return np.broadcast_to(column, (seeds, len(rows)))
+    return np.moveaxis(column, 0, 1)
+
+
+def _train_one(
+    config: TrainConfig, seeds: int, run_dir: Path, report, stop_after_updates=None
+) -> tuple:
+    """Train seeds ``0 .. seeds - 1`` of ``config`` into ``run_dir`` as one sweep whose
+    members run one after another (``batching="map"``): seed i is ``train --seed i`` bit
+    for bit. Like any run it resumes from its last checkpoint and reuses a complete run;
+    a directory holding another configuration is set aside first. Returns ``(runner with
+    a leading seed axis, metrics dict of (seeds, updates) arrays and "wall_s")``, or None
+    when ``stop_after_updates`` ended it early (as a kill would)."""
+    from jaxplatoon.ppo.sweep import Sweep, sweep_run
+
+    sweep = Sweep(config, seeds=tuple(range(seeds)), batching="map")
+    _set_aside_stale(run_dir, sweep, report)
+    if (run_dir / "status.json").exists():
+        report(f"  {config.controller}: reusing the complete run in {run_dir}")
+
+    def progress(done, row):
+        ret = float("nan") if row["mean_return"] is None else row["mean_return"]
+        report(
+            f"  {config.controller}: update {done}/{row['num_updates']}, "
+            f"{row['steps_per_s_run']:,.0f} steps/s over {seeds} seeds, return {ret:.1f}"
+        )
+
+    runner, rows, _ = sweep_run(
+        sweep, run_dir, progress=progress, report=lambda m: report(f"  {m}"),
+        mesh=_member_mesh(seeds),
+        stop_after_updates=stop_after_updates,
+    )  # fmt: skip
+    if len(rows) < config.num_updates:
+        return None
+    metrics = {k: _per_seed_column(rows, k, seeds) for k in rows[0]}
+    metrics["wall_s"] = json.loads((run_dir / "status.json").read_text()).get("wall_s")
+    return runner, metrics
+
+
+# ---- stage 2: analyses ----------------------------------------------------------------
+
+
+def _per_seed(fn, runner, config: TrainConfig | None):
+    """``fn(policy)`` vmapped over the seeds of ``runner`` (or once for car-following,
+    with a seed axis of 1), jitted as one call."""
+    if config is None:
+        policy = as_policy("car_following")
+        return jax.tree.map(lambda x: x[None], jax.jit(lambda: fn(policy))())
+
+    def one(agent, si_state):
+        return fn(trained_policy(PolicyParts(agent, si_state), config))
+
+    return jax.jit(jax.vmap(one))(runner.agent, runner.si_state)
+
+
+def _case_studies(policies, rc: ReproduceConfig) -> dict:
+    """Every controller in every case of :data:`CASES`: one vmapped call per controller."""
+    base = env.make_params()
+    ps = env.scenario_batch(base, CASES.values())
+    out = {}
+    for name, (runner, cfg) in policies.items():
+
+        def cases(pol):
+            return jax.vmap(
+                lambda p: analysis.case_study(pol, p, jax.random.key(7), rc.case_steps)
+            )(ps)
+
+        res = jax.tree.map(np.asarray, _per_seed(cases, runner, cfg))  # (seeds, case, ...)
+        out[name] = {c: jax.tree.map(lambda x, i=i: x[:, i], res) for i, c in enumerate(CASES)}
+    return out
+
+
+def _regions(policies, rc: ReproduceConfig) -> dict:
+    """The S1 and S2 safety regions of every controller: one vmapped call per controller."""
+    base = env.make_params()
+    out = {}
+    for name, (runner, cfg) in policies.items():
+
+        def regions(pol):
+            return analysis.paper_regions(
+                pol,
+                base,
+                jax.random.key(3),
+                magnitudes=rc.magnitudes,
+                durations=rc.durations,
+                steps=rc.region_steps,
+            )
+
+        safe = np.asarray(_per_seed(regions, runner, cfg))  # (seeds, region, M, D)
+        out[name] = {r: safe[:, i] for i, r in enumerate(REGIONS)}
+    return out
+
+
+def _population_params(pc: PlatoonConfig, episodes: int) -> env.EnvParams:
+    """One EnvParams per episode (leading axis): a draw of drivers each with
+    ``heterogeneous``, the same drivers repeated otherwise."""
+    if pc.heterogeneous:
+        return jax.vmap(lambda k: env.make_params(pc, key=k))(
+            jax.random.split(jax.random.key(11), episodes)
+        )
+    return jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (episodes, *jnp.shape(x))), env.make_params(pc)
+    )
+
+
+def _statistics(policies, rc: ReproduceConfig) -> dict:
+    """Per controller and driver population, each statistic per seed (mean over that
+    seed's episodes of the training scenario).
+
+    Populations with the same car-following model differ only in data, so they share one
+    vmapped call (one compilation) per controller; the OVM populations are one call, IDM
+    another."""
+    B = rc.stats_episodes_per_seed
+    groups: dict[str, list[str]] = {}
+    for pop, pc in POPULATIONS.items():
+        groups.setdefault(pc.model, []).append(pop)
+    out = {}
+    for pops in groups.values():
+        params = jax.tree.map(
+            lambda *xs: jnp.stack(xs), *(_population_params(POPULATIONS[q], B) for q in pops)
+        )  # (population, episode, ...)
+        for name, (runner, cfg) in policies.items():
+
+            def stats(pol, params=params):
+                def episode(ep_key, p):
+                    traj = rollout(pol, ep_key, p, p.episode_steps)
+                    m = episode_metrics(traj, p)
+                    return {key: jnp.asarray(m.get(key, 0.0), jnp.float32) for key in STAT_KEYS}
+
+                def population(p):
+                    keys = jax.random.split(jax.random.key(5), B)
+                    return jax.tree.map(jnp.mean, jax.vmap(episode)(keys, p))
+
+                return jax.vmap(population)(params)
+
+            # trained on the paper's drivers: other populations test transfer (the shared
+            # SI state keeps adapting only in training, so it is frozen here)
+            res = _per_seed(stats, runner, cfg)  # (seed, population)
+            for i, pop in enumerate(pops):
+                out.setdefault(name, {})[pop] = {
+                    k: np.asarray(v)[:, i].tolist() for k, v in res.items()
+                }
+    # the order of POPULATIONS, whatever the grouping
+    return {name: {pop: per[pop] for pop in POPULATIONS} for name, per in out.items()}
+
+
+def _si_comparison(rc: ReproduceConfig) -> dict:
+    """Learned SI against RLS: MSE per follower over seeds, and seed 0's trace."""
+    from jaxplatoon import si
+    from jaxplatoon.si.evaluate import predictions, train_online
+
+    pc = PlatoonConfig()
+    params = env.make_params(pc)
+    pos = si.positions(pc.n, pc.cav)
+    out = {"positions": list(pos)}
+    for kind in ("learned", "rls"):
+        est = si.make(kind, pc)
+
+        def run(key, est=est):
+            k_train, k_eval = jax.random.split(key)
+            state, _ = train_online(
+                k_train, est, params, num_platoons=rc.si_platoons, steps=rc.si_steps
+            )
+            f_hat, a_obs = predictions(k_eval, est, state, params, num_platoons=16)
+            return jnp.mean((f_hat - a_obs) ** 2, axis=(0, 1)), f_hat[:, 0], a_obs[:, 0]
+
+        mse, f_hat, a_obs = jax.jit(jax.vmap(run))(jax.random.split(jax.random.key(21), rc.seeds))
+        out[kind] = {
+            "mse": np.asarray(mse).tolist(),  # (seeds, n_pos)
+            "trace_pred": np.asarray(f_hat[0]).tolist(),  # (200, n_pos), seed 0, platoon 0
+            "trace_true": np.asarray(a_obs[0]).tolist(),
+        }
+    return out
+
+
+def _curves(trained: dict, episode_steps: int) -> dict:
+    out = {}
+    for name, (_, metrics, _) in trained.items():
+        ret = np.asarray(metrics["mean_return"], np.float64)  # (seeds, updates)
+        has = np.asarray(metrics["episodes"]) > 0
+        ret = np.where(has, ret, np.nan)
+        episodes = np.asarray(metrics["env_steps"][0], np.float64) / episode_steps
+        out[name] = {"episodes": episodes.tolist(), "mean_return": ret.tolist()}
+    return out
+
+
+# ---- metrics, report ------------------------------------------------------------------
+
+
+def _case_summary(cases: dict) -> dict:
+    """Per controller and case: collision step per seed, min h_c, min follower h_j, and the
+    executed action's range."""
+    out = {}
+    for name, per_case in cases.items():
+        out[name] = {}
+        for case, r in per_case.items():
+            out[name][case] = {
+                "collision_step": np.asarray(r["collision_step"]).tolist(),
+                "min_h_cav": np.min(r["h_cav"], axis=-1).tolist(),
+                "min_h_followers": np.min(r["h_followers"], axis=1).tolist(),
+                "u_min": np.min(r["u"], axis=-1).tolist(),
+                "u_max": np.max(r["u"], axis=-1).tolist(),
+                # what the policy asked for and how fast the CAV went in the first 8 s
+                "u_rl_mean_8s": np.mean(r["u_rl"][:, :80], axis=-1).tolist(),
+                "v_cav_max_8s": np.max(
+                    r["v"][:, :81, int(np.asarray(r["cav"]).flat[0])], axis=-1
+                ).tolist(),
+            }
+    return out
+
+
+def _region_metrics(regions: dict, durations) -> dict:
+    out = {}
+    for name, per in regions.items():
+        out[name] = {}
+        for region, safe in per.items():
+            rows = [analysis.region_summary(s, durations) for s in safe]
+            out[name][region] = {
+                "safe_cells": [r["safe_cells"] for r in rows],
+                "cells": rows[0]["cells"],
+                "safe_percent": [r["safe_percent"] for r in rows],
+                "safe_duration_s": [r["safe_duration_s"] for r in rows],  # (seeds, M)
+            }
+    return out
+
+
+def _member_mesh(members: int):
+    """A member mesh over every device when there are several and ``members`` splits
+    evenly over them, else None (one device)."""
+    n = jax.device_count()
+    if n < 2 or members % n:
+        return None
+    from jaxplatoon.ppo.sharding import member_mesh
+
+    return member_mesh()
+
+
+# ---- the pipeline ---------------------------------------------------------------------
+
+
+def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
+    """Run every stage into ``out``; returns the metrics written to ``metrics.json``."""
+    from jaxplatoon.paper import figures
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stages = {}
+    t = time.perf_counter()
+    report(f"[1/3] training {', '.join(TRAINED)}: {rc.seeds} seeds each")
+    trained = {}
+    for name in TRAINED:
+        cfg = rc.train.replace(controller=name)
+        runner, metrics = _train_one(cfg, rc.seeds, out / "runs" / name, report)
+        trained[name] = (runner, metrics, cfg)
+    stages["train"] = time.perf_counter() - t
+
+    ablation_doc = None
+    if rc.ablation:
+        t = time.perf_counter()
+        report(f"[ablation] couplings x rewards: {len(rc.ablation)} variants, {rc.seeds} seeds")
+        budget = ablation.Budget(
+            train_platoons=64 if not rc.smoke else 4,
+            steps=rc.region_steps,
+            magnitudes=ablation.ABLATION_MAGNITUDES if not rc.smoke else rc.magnitudes,
+            durations=ablation.ABLATION_DURATIONS if not rc.smoke else rc.durations,
+        )
+        ablation_doc = ablation.run(
+            rc.train, rc.ablation, rc.seeds, out / "runs" / "ablation", report, _member_mesh,
+            budget,
+        )  # fmt: skip
+        stages["ablation"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    report("[2/3] analyses: case studies, safety regions, statistics, SI against RLS")
+    policies = {"car_following": (None, None)}
+    policies.update({n: (r, c) for n, (r, _, c) in trained.items()})
+    cases = _case_studies(policies, rc)
+    runner_sr, _, cfg_sr = trained["safe_rl"]
+    runner_si, _, cfg_si = trained["safe_rl_si"]
+    nominal_333 = {"estimator": "nominal", "nominal_alphas": (3.0, 3.0, 3.0)}
+    alt = {  # "without SI" the authors' way too: the SI-trained actor, the nominal model
+        "safe_rl_nominal_333": (runner_sr, cfg_sr.replace(**nominal_333)),
+        "safe_rl_si_nominal_333": (runner_si, cfg_si.replace(**nominal_333)),
+    }
+    cases.update(_case_studies(alt, rc))
+    regions = _regions(policies, rc)
+    stats = _statistics(policies, rc)
+    si_cmp = _si_comparison(rc)
+    curves = _curves(trained, env.make_params().episode_steps)
+    stages["analyses"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    report("[3/3] figures and report")
+    fig_dir = out / "figures"
+    names = figures.reproduction_figures(
+        fig_dir, curves=curves, si=si_cmp, cases=cases, regions=regions, rc=rc
+    )
+    if ablation_doc is not None:
+        figures.ablation_figure(ablation_doc, fig_dir / "ablation.png")
+        names.append("ablation.png")
+    metrics = {
+        # how long each training run used here took when it was trained (None: unrecorded)
+        "train_wall_s": {n: m.get("wall_s") for n, (_, m, _) in trained.items()},
+        "machine": "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine()),
+        "config": {
+            "budget": "smoke (tiny)" if rc.smoke else "paper preset",
+            "seeds": rc.seeds,
+            "train": dataclasses.asdict(rc.train),
+            "stats_episodes": rc.stats_episodes_per_seed * rc.seeds,
+            "magnitudes": list(rc.magnitudes),
+            "durations": list(rc.durations),
+        },
+        "curves": curves,
+        "si": si_cmp,
+        "cases": _case_summary(cases),
+        "regions": _region_metrics(regions, rc.durations),
+        "statistics": stats,
+        "figures": [f"figures/{n}" for n in names],
+    }
+    if ablation_doc is not None:
+        metrics["ablation"] = ablation_doc
+    stages["figures"] = time.perf_counter() - t
+    metrics["stages"] = stages
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
+    write_report(metrics, out)
+    stages["total"] = sum(stages.values())
+    report(f"wrote {out / 'REPORT.md'} ({stages['total']:.0f} s in all)")
+    return metrics

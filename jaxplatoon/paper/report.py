@@ -1,0 +1,166 @@
+"""The reproduction's report: ``results/REPORT.md`` from ``metrics.json``, the claims
+table (:mod:`jaxplatoon.paper.claims`), the coupling ablation's section and the
+statistics beyond the paper."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from jaxplatoon.analysis import fmt_ci
+from jaxplatoon.io import atomic_write_text, markdown_table
+from jaxplatoon.paper import ablation
+from jaxplatoon.paper.claims import table
+
+# the episode statistics of the report's last table (jaxplatoon.rollout.metrics keys)
+STAT_KEYS = (
+    "collision",
+    "min_h_cav",
+    "infeasible",
+    "mean_abs_u_safe",
+    "string_stability",
+    "return",
+)
+
+
+def ablation_section(metrics: dict) -> list[str]:
+    """The report's coupling-ablation section (empty without an ablation)."""
+    doc = metrics.get("ablation")
+    if doc is None:
+        return []
+    train = metrics["config"]["train"]
+    default = ablation.Variant(
+        "safe_rl_si",
+        _reward_name(train["platoon"]["reward"]),
+        train.get("coupling", "consistent"),
+        train.get("correction_weight") if "penalty" in train.get("coupling", "") else None,
+    ).name
+    chosen = doc["chosen"]
+    c = doc["criteria"]
+    g = doc["grid"]
+    lines = [
+        "## Coupling ablation",
+        "",
+        "How PPO is coupled to the safety layer (`TrainConfig.coupling`) and with which reward "
+        f"(`--reward`): every variant trained with the paper preset on {doc['seeds']} seeds "
+        "(seeds 0.. of `train --seed`), PPO with the same reward on the same seeds as its "
+        "baseline. Return, |u - mu| (the layer's correction of the actor's mean) and row "
+        "activity on the training scenario (64 platoons, the deterministic policy); mu_eq the "
+        "actor's raw mean at equilibrium; k_j the trained follower gains; case studies as "
+        "above; the region gains over the PPO seed of the same reward on a "
+        f"{len(g['magnitudes'])} x {len(g['durations'])} grid (0-6 m/s^2 x 0-8 s in steps "
+        "of 0.5).",
+        "",
+        f"The default is chosen by: S2 safe in both cases in >= {c['s2_safe_share']:.0%} of "
+        f"seeds, S1 safe, S1 region >= +{c['s1_region_gain_percent']:g} %, S2 duration >= "
+        f"+{c['s2_duration_gain_s']:g} s, a return within {c['return_within']:.0%} of PPO's, "
+        f"and a mean |u - mu| <= {c['max_correction']:g} m/s^2.",
+        "",
+        ablation.table(doc),
+        "",
+        f"The criteria recommend: **{chosen}**. This report's `safe_rl_si` and `safe_rl` "
+        f"were trained with: **{default}**"
+        + (" (the same)." if chosen == default else " (not the recommended variant)."),
+        "",
+        *_shortfall(doc),
+        "![coupling ablation](figures/ablation.png)",
+        "",
+    ]
+    return lines
+
+
+def _shortfall(doc: dict) -> list[str]:
+    """Which criteria the recommended variant fails, with its measurements."""
+    chosen = doc["variants"].get(doc["chosen"]) if doc["chosen"] else None
+    if chosen is None:
+        return []
+    failed = [k for k, ok in chosen["verdict"].items() if not ok]
+    if not failed:
+        return ["It meets every criterion.", ""]
+    c = doc["criteria"]
+    col = chosen["collides"]
+    both = zip(col["S2_hdv3_surges"], col["S2_hdv4_surges"], strict=True)
+    s2_safe = sum(not (a or b) for a, b in both)
+    measured = {
+        "S2 safe (both cases)": f"S2 safe in both cases in {s2_safe}/{len(chosen['return'])} seeds",
+        "S1 safe": "S1 collides in some seed",
+        "S1 region": f"S1 region {fmt_ci(chosen['s1_region_gain_percent'])} % against "
+        f"+{c['s1_region_gain_percent']:g} %",
+        "S2 duration": f"S2 safe duration {fmt_ci(chosen['s2_duration_gain_s'])} s against "
+        f"+{c['s2_duration_gain_s']:g} s",
+        "return": f"return {100 * ablation.relative_return(chosen):+.0f} % of PPO's against "
+        f"-{100 * c['return_within']:g} %",
+        "correction": f"mean |u - mu| {fmt_ci(chosen['correction'])} m/s^2 against "
+        f"{c['max_correction']:g}",
+    }
+    others = sum(all(r["verdict"].values()) for r in doc["variants"].values())
+    return [
+        ("No variant meets every criterion" if not others else "")
+        + ("; the" if not others else "The")
+        + " recommended one fails: "
+        + "; ".join(measured[k] for k in failed)
+        + ".",
+        "",
+    ]
+
+
+def _reward_name(reward: dict) -> str:
+    from jaxplatoon.config import REWARD_PRESETS, config_to_dict
+
+    def plain(d):  # as JSON has it (tuples become lists)
+        return json.loads(json.dumps(d))
+
+    for name, preset in REWARD_PRESETS.items():
+        if plain(config_to_dict(preset)) == plain({**config_to_dict(preset), **reward}):
+            return name
+    return "custom"
+
+
+def _train_wall_sentence(walls) -> str:
+    if not walls:
+        return ""
+    return (
+        "Training runs used (their own wall-clock when trained, compilation included): "
+        + ", ".join(f"{k} {'unrecorded' if v is None else f'{v:.0f} s'}" for k, v in walls.items())
+        + "."
+    )
+
+
+def write_report(metrics: dict, out) -> str:
+    """``out/REPORT.md`` from ``metrics``; raises ``ValueError`` naming what is missing
+    and writes nothing when the inputs are incomplete."""
+    rows = table(metrics)  # validates first: nothing is written on bad input
+    stages = metrics["stages"]
+    lines = [
+        "# Reproduction report",
+        "",
+        f"Machine: {metrics['machine']}. Budget: {metrics['config']['budget']}.",
+        "",
+        "Stage wall-clock: " + ", ".join(f"{k} {v:.0f} s" for k, v in stages.items()) + ".",
+        _train_wall_sentence(metrics.get("train_wall_s")),
+        "",
+        "Values are means over seeds with a 95 % Student-t interval (± half-width).",
+        "",
+        markdown_table(["claim", "paper", "ours", "holds", "note"], rows),
+        "",
+        *ablation_section(metrics),
+        "## Figures",
+        "",
+        *[f"- `{name}`" for name in metrics.get("figures", [])],
+        "",
+        "## Statistics beyond the paper",
+        "",
+        "Training scenario (head random walk), "
+        f"{metrics['config']['stats_episodes']} episodes per controller and population.",
+        "",
+    ]
+    stat_rows = []
+    for name, per in metrics["statistics"].items():
+        for pop, st in per.items():
+            stat_rows.append(
+                {"controller": name, "drivers": pop, **{k: fmt_ci(v) for k, v in st.items()}}
+            )
+    lines += [markdown_table(["controller", "drivers", *STAT_KEYS], stat_rows), ""]
+    text = "\n".join(lines)
+    atomic_write_text(Path(out) / "REPORT.md", text)
+    return text
