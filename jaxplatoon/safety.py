@@ -9,7 +9,48 @@ from flax import struct
 from jaxplatoon import cbf
 from jaxplatoon.qp import arrow, solve_qp
 
-FILTER_METHODS = ("ipm", "qpax", "exact")
+
+def _solve_exact(terms, u_rl, b, dtype, options):
+    """The structured closed form (:func:`jaxplatoon.cbf.solve_exact`)."""
+    if options:
+        raise ValueError(f"the exact solution takes no options, got {sorted(options)}")
+    u_qp = cbf.solve_exact(terms, u_rl, b)
+    w = jnp.concatenate([(u_qp - u_rl)[None], cbf.slacks(terms, u_qp)])
+    return u_qp, w, jnp.bool_(True), jnp.int32(0)
+
+
+def _solve_ipm(terms, u_rl, b, dtype, options):
+    """The structured interior-point method (:func:`jaxplatoon.qp.arrow.solve`)."""
+    nf = b.shape[-1]
+    (du, y), status = arrow.solve(cbf.arrow_form(terms, u_rl, b), **_ipm_options(dtype, options))
+    w = jnp.concatenate([du[None], y[1 : 1 + nf]])
+    return u_rl + du, w, status.converged, status.iterations
+
+
+def _solve_qpax(terms, u_rl, b, dtype, options):
+    """The dense QP through ``qpax`` (:func:`jaxplatoon.qp.solve_qp`; LAPACK inside)."""
+    Q, q, G, h = cbf.qp_matrices(terms, u_rl, b)
+    w, status = solve_qp(Q, q, G, h, method="qpax", return_info=True, **options)
+    if status is None:
+        return u_rl + w[0], w, jnp.bool_(True), jnp.int32(0)
+    return u_rl + w[0], w, status.converged, status.iterations
+
+
+# The safety layer's QP solvers: ``solve(terms, u_rl, b, dtype, options) -> (u_qp, w,
+# converged, iterations)``, chosen once by name (:func:`layer_solver`).
+LAYER_SOLVERS = {"ipm": _solve_ipm, "qpax": _solve_qpax, "exact": _solve_exact}
+FILTER_METHODS = tuple(LAYER_SOLVERS)
+
+
+def layer_solver(method):
+    """The solver of :data:`LAYER_SOLVERS` called ``method`` (or ``method`` itself, a solver
+    already chosen); the one place a method name is checked."""
+    if callable(method):
+        return method
+    try:
+        return LAYER_SOLVERS[method]
+    except (KeyError, TypeError):
+        raise ValueError(f"method must be one of {FILTER_METHODS}, got {method!r}") from None
 
 
 @struct.dataclass
@@ -48,7 +89,8 @@ def safety_filter(
       params: :class:`~jaxplatoon.env.EnvParams` (cav, tau, a_min, a_max).
       method: "ipm" (default: the structured interior-point method of
         :mod:`jaxplatoon.qp.arrow` on the arrowhead form of the QP), "qpax" (the dense QP
-        through ``qpax``) or "exact" (the structured closed form).
+        through ``qpax``) or "exact" (the structured closed form): a name of
+        :data:`LAYER_SOLVERS`, or the solver :func:`layer_solver` chose.
       **solver_options: for "ipm", ``max_iter``, ``tol``, ``unroll``, ``polish`` and
         ``finish_early`` (see :func:`jaxplatoon.qp.arrow.solve`); for "qpax", the keywords
         of :func:`jaxplatoon.qp.solve_qp`.
@@ -72,8 +114,7 @@ def safety_filter(
       >>> round(float(u), 3)      # u <= (v_{c-1} - v_c + k_c h_c) / tau = (5 - 4.5) / 0.3
       1.667
     """
-    if method not in FILTER_METHODS:
-        raise ValueError(f"method must be one of {FILTER_METHODS}, got {method!r}")
+    solve = layer_solver(method)
     dtype = jnp.result_type(state.s.dtype, jnp.float32)
     u_rl = jnp.asarray(u_rl, dtype).reshape(())
     terms = cbf.cbf_terms(
@@ -89,26 +130,8 @@ def safety_filter(
     )
     safe_terms, infeasible = cbf.feasible_surrogate(terms)
     nf = safe_terms.c_followers.shape[-1]
-    if isinstance(slack_weight, int | float) and not slack_weight > 0:
-        raise ValueError(f"slack_weight must be > 0, got {slack_weight}")
-    b = jnp.full((nf,), slack_weight, dtype)
-    converged, iterations = jnp.bool_(True), jnp.int32(0)
-    if method == "exact":
-        u_qp = cbf.solve_exact(safe_terms, u_rl, b)
-        w = jnp.concatenate([(u_qp - u_rl)[None], cbf.slacks(safe_terms, u_qp)])
-    elif method == "ipm":
-        (du, y), status = arrow.solve(
-            cbf.arrow_form(safe_terms, u_rl, b), **_ipm_options(dtype, solver_options)
-        )
-        u_qp = u_rl + du
-        w = jnp.concatenate([du[None], y[1 : 1 + nf]])
-        converged, iterations = status.converged, status.iterations
-    else:
-        Q, q, G, h = cbf.qp_matrices(safe_terms, u_rl, b)
-        w, status = solve_qp(Q, q, G, h, method=method, return_info=True, **solver_options)
-        u_qp = u_rl + w[0]
-        if status is not None:
-            converged, iterations = status.converged, status.iterations
+    b = jnp.full((nf,), _positive(slack_weight), dtype)
+    u_qp, w, converged, iterations = solve(safe_terms, u_rl, b, dtype, solver_options)
     u = cbf.fallback_action(terms, infeasible, u_qp)
     w = jnp.where(infeasible, jnp.concatenate([(terms.a_min - u_rl)[None], w[1:]]), w)
     _, _, G, h = cbf.qp_matrices(terms, u_rl)  # margins against the true constraints
@@ -123,6 +146,13 @@ def safety_filter(
         iterations=iterations,
     )
     return u, info
+
+
+def _positive(slack_weight):
+    """``slack_weight``, checked where it is a Python number (a traced one is data)."""
+    if isinstance(slack_weight, int | float) and not slack_weight > 0:
+        raise ValueError(f"slack_weight must be > 0, got {slack_weight}")
+    return slack_weight
 
 
 def _ipm_options(dtype, options):
@@ -218,13 +248,10 @@ def make_safe_action(method: str | None, slack_weight: float = 1.0):
     callers never test for the missing layer again."""
     if method is None:
         return no_safety_layer
-    if method not in FILTER_METHODS:
-        raise ValueError(f"method must be one of {FILTER_METHODS} or None, got {method!r}")
-
-    bound = slack_weight
+    solver, bound = layer_solver(method), slack_weight  # the name is checked here, once
 
     def action(theta_cbf, u, state, f_hat, params, slack_weight=bound):
-        return safe_action(theta_cbf, u, state, f_hat, params, method, slack_weight=slack_weight)
+        return safe_action(theta_cbf, u, state, f_hat, params, solver, slack_weight=slack_weight)
 
     return action
 

@@ -100,7 +100,7 @@ def test_two_devices_equal_one_device():
 MULTI = textwrap.dedent(
     """
     import sys
-    from jaxplatoon.cli import _distributed
+    from jaxplatoon.process import distributed as _distributed
     _distributed(sys.argv[1], 2, int(sys.argv[2]))
     import jax
     assert jax.process_count() == 2 and len(jax.devices()) == 2, jax.devices()

@@ -356,67 +356,55 @@ def _member_mesh(members: int):
 # ---- the pipeline ---------------------------------------------------------------------
 
 
-def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
-    """Run every stage into ``out``; returns the metrics written to ``metrics.json``."""
-    from jaxplatoon.paper import figures
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    stages = {}
-    t = time.perf_counter()
+def _train_stage(out: Path, rc: ReproduceConfig, report) -> dict:
+    """Every trained controller of the paper: ``{name: (runner, metrics, config)}``."""
     report(f"[1/3] training {', '.join(TRAINED)}: {rc.seeds} seeds each")
     trained = {}
     for name in TRAINED:
         cfg = rc.train.replace(controller=name)
         runner, metrics = _train_one(cfg, rc.seeds, out / "runs" / name, report)
         trained[name] = (runner, metrics, cfg)
-    stages["train"] = time.perf_counter() - t
+    return trained
 
-    ablation_doc = None
-    if rc.ablation:
-        t = time.perf_counter()
-        report(f"[ablation] couplings x rewards: {len(rc.ablation)} variants, {rc.seeds} seeds")
-        budget = ablation.Budget(
-            train_platoons=64 if not rc.smoke else 4,
-            steps=rc.region_steps,
-            magnitudes=ablation.ABLATION_MAGNITUDES if not rc.smoke else rc.magnitudes,
-            durations=ablation.ABLATION_DURATIONS if not rc.smoke else rc.durations,
-        )
-        ablation_doc = ablation.run(
-            rc.train, rc.ablation, rc.seeds, out / "runs" / "ablation", report, _member_mesh,
-            budget,
-        )  # fmt: skip
-        stages["ablation"] = time.perf_counter() - t
 
-    t = time.perf_counter()
+def _ablation_stage(out: Path, rc: ReproduceConfig, report) -> dict:
+    """The coupling ablation's document (:func:`jaxplatoon.paper.ablation.run`)."""
+    report(f"[ablation] couplings x rewards: {len(rc.ablation)} variants, {rc.seeds} seeds")
+    budget = ablation.Budget(
+        train_platoons=64 if not rc.smoke else 4,
+        steps=rc.region_steps,
+        magnitudes=ablation.ABLATION_MAGNITUDES if not rc.smoke else rc.magnitudes,
+        durations=ablation.ABLATION_DURATIONS if not rc.smoke else rc.durations,
+    )
+    return ablation.run(
+        rc.train, rc.ablation, rc.seeds, out / "runs" / "ablation", report, _member_mesh, budget
+    )
+
+
+def _analyses_stage(trained: dict, rc: ReproduceConfig, report) -> dict:
+    """Case studies, safety regions, statistics, SI against RLS and the training curves."""
     report("[2/3] analyses: case studies, safety regions, statistics, SI against RLS")
     policies = {"car_following": (None, None)}
     policies.update({n: (r, c) for n, (r, _, c) in trained.items()})
     cases = _case_studies(policies, rc)
-    runner_sr, _, cfg_sr = trained["safe_rl"]
-    runner_si, _, cfg_si = trained["safe_rl_si"]
     nominal_333 = {"estimator": "nominal", "nominal_alphas": (3.0, 3.0, 3.0)}
     alt = {  # "without SI" the authors' way too: the SI-trained actor, the nominal model
-        "safe_rl_nominal_333": (runner_sr, cfg_sr.replace(**nominal_333)),
-        "safe_rl_si_nominal_333": (runner_si, cfg_si.replace(**nominal_333)),
+        f"{name}_nominal_333": (trained[name][0], trained[name][2].replace(**nominal_333))
+        for name in ("safe_rl", "safe_rl_si")
     }
     cases.update(_case_studies(alt, rc))
-    regions = _regions(policies, rc)
-    stats = _statistics(policies, rc)
-    si_cmp = _si_comparison(rc)
-    curves = _curves(trained, env.make_params().episode_steps)
-    stages["analyses"] = time.perf_counter() - t
+    return {
+        "cases": cases,
+        "regions": _regions(policies, rc),
+        "statistics": _statistics(policies, rc),
+        "si": _si_comparison(rc),
+        "curves": _curves(trained, env.make_params().episode_steps),
+    }
 
-    t = time.perf_counter()
-    report("[3/3] figures and report")
-    fig_dir = out / "figures"
-    names = figures.reproduction_figures(
-        fig_dir, curves=curves, si=si_cmp, cases=cases, regions=regions, rc=rc
-    )
-    if ablation_doc is not None:
-        figures.ablation_figure(ablation_doc, fig_dir / "ablation.png")
-        names.append("ablation.png")
-    metrics = {
+
+def _metrics(trained: dict, results: dict, rc: ReproduceConfig, figures: list) -> dict:
+    """What ``metrics.json`` holds (the report is written from it alone)."""
+    return {
         # how long each training run used here took when it was trained (None: unrecorded)
         "train_wall_s": {n: m.get("wall_s") for n, (_, m, _) in trained.items()},
         "machine": "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine()),
@@ -428,13 +416,43 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
             "magnitudes": list(rc.magnitudes),
             "durations": list(rc.durations),
         },
-        "curves": curves,
-        "si": si_cmp,
-        "cases": _case_summary(cases),
-        "regions": _region_metrics(regions, rc.durations),
-        "statistics": stats,
-        "figures": [f"figures/{n}" for n in names],
+        "curves": results["curves"],
+        "si": results["si"],
+        "cases": _case_summary(results["cases"]),
+        "regions": _region_metrics(results["regions"], rc.durations),
+        "statistics": results["statistics"],
+        "figures": [f"figures/{n}" for n in figures],
     }
+
+
+def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
+    """Run every stage into ``out``; returns the metrics written to ``metrics.json``."""
+    from jaxplatoon.paper import figures
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stages, t = {}, time.perf_counter()
+    trained = _train_stage(out, rc, report)
+    stages["train"] = time.perf_counter() - t
+    ablation_doc = None
+    if rc.ablation:
+        t = time.perf_counter()
+        ablation_doc = _ablation_stage(out, rc, report)
+        stages["ablation"] = time.perf_counter() - t
+    t = time.perf_counter()
+    results = _analyses_stage(trained, rc, report)
+    stages["analyses"] = time.perf_counter() - t
+    t = time.perf_counter()
+    report("[3/3] figures and report")
+    fig_dir = out / "figures"
+    names = figures.reproduction_figures(
+        fig_dir, curves=results["curves"], si=results["si"], cases=results["cases"],
+        regions=results["regions"], rc=rc,
+    )  # fmt: skip
+    if ablation_doc is not None:
+        figures.ablation_figure(ablation_doc, fig_dir / "ablation.png")
+        names.append("ablation.png")
+    metrics = _metrics(trained, results, rc, names)
     if ablation_doc is not None:
         metrics["ablation"] = ablation_doc
     stages["figures"] = time.perf_counter() - t

@@ -183,15 +183,7 @@ def _placed(job: Job, mesh):
     return abstract, abstract_on(abstract, shardings), lambda r: place(r, shardings)
 
 
-def run_loop(
-    job: Job,
-    run_dir,
-    *,
-    progress=None,
-    report=print,
-    stop_after_updates: int | None = None,
-    mesh=None,
-):
+def run_loop(job: Job, run_dir, mesh=None, *, progress=None, report=print, stop_after_updates=None):
     """Train (or resume) ``job`` into ``run_dir``; returns ``(runner, rows, seconds)``,
     ``seconds`` the time spent in updates by this call.
 

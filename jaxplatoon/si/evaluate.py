@@ -17,6 +17,13 @@ import jax.numpy as jnp
 
 from jaxplatoon import controllers, env, si
 
+# the --drivers names of the CLI and the populations they stand for
+DRIVER_FLAGS = {"identical": "identical OVM", "heterogeneous": "heterogeneous OVM", "idm": "IDM"}
+# per-platoon models see one transition per step: a smaller buffer and minibatch
+PER_PLATOON_SI = {"buffer": 2000, "batch": 64}
+CAV_NOISE = 0.5  # std of the exploration noise on the car-following CAV (m/s^2)
+EVAL_STEPS = 200  # steps of a held-out rollout
+
 
 def _actions(key, states, params, p_axis, cav_noise):
     def act(st, p):
@@ -33,7 +40,7 @@ def train_online(
     *,
     num_platoons: int = 64,
     steps: int = 2000,
-    cav_noise: float = 0.5,
+    cav_noise: float = CAV_NOISE,
 ):
     """Online identification; returns ``(si_state, loss_history (steps, n_pos))``.
 
@@ -71,8 +78,8 @@ def predictions(
     params,
     *,
     num_platoons: int = 64,
-    steps: int = 200,
-    cav_noise: float = 0.5,
+    steps: int = EVAL_STEPS,
+    cav_noise: float = CAV_NOISE,
 ):
     """Held-out rollouts of the training scenario: ``(f_hat, a_obs)``, each
     (steps, num_platoons, n_pos), the estimate and the observed acceleration per position
@@ -151,7 +158,7 @@ def mse_table(
         n_eval = num_platoons if per_platoon else eval_platoons
         for kind in ("learned", "rls"):
             k_train, k_eval = jax.random.split(jax.random.fold_in(key, len(rows)))
-            lc = si.LearnedSIConfig(buffer=2000, batch=64) if per_platoon else si.LearnedSIConfig()
+            lc = si.LearnedSIConfig(**PER_PLATOON_SI) if per_platoon else si.LearnedSIConfig()
             est = si.make(kind, pc, per_platoon=per_platoon, learned_cfg=lc)
             state, _ = jax.jit(
                 lambda k, p, est=est: train_online(
@@ -167,3 +174,41 @@ def mse_table(
             row["paper_vehicle_4"] = PAPER_MSE_VEHICLE_4[kind] if name == "identical OVM" else ""
             rows.append(row)
     return rows
+
+
+def _sci(x: float) -> str:
+    """1e-4, not 0.0001."""
+    mantissa, exponent = f"{x:e}".split("e")
+    return f"{float(mantissa):g}e{int(exponent)}"
+
+
+def mse_report(rows: list[dict], *, steps: int, num_platoons: int) -> str:
+    """The markdown report of :func:`mse_table`'s rows; every hyperparameter it names is
+    read from the estimators' configs."""
+    from jaxplatoon.config import PlatoonConfig
+    from jaxplatoon.io import markdown_table
+    from jaxplatoon.si.learned import LearnedSIConfig
+    from jaxplatoon.si.rls import RLSConfig
+
+    lc, per, rc = LearnedSIConfig(), LearnedSIConfig(**PER_PLATOON_SI), RLSConfig()
+    cols = [k for k in rows[0] if k.startswith("mse_vehicle_")] if rows else []
+    cols = ["drivers", "estimator", *cols, "paper_vehicle_4"]
+    return "\n".join(
+        [
+            f"# Acceleration-prediction MSE (m^2/s^4), held-out {EVAL_STEPS}-step rollouts",
+            "",
+            f"Online training: {steps} steps x {num_platoons} platoons of the training "
+            f"scenario (head random walk, CAV car-following plus N(0, {CAV_NOISE:g}^2) "
+            f"exploration), paper hyperparameters (Adam {_sci(lc.lr)}, batch {lc.batch}, buffer "
+            f"{lc.buffer:,}; per-platoon models buffer {per.buffer:,}, batch {per.batch}; RLS "
+            f"forgetting {rc.forgetting:g}, initial weights {rc.w_init:g}). Command: "
+            f"`python -m jaxplatoon si-eval --steps {steps} --platoons {num_platoons}`.",
+            "",
+            'The paper reports the MSE of "vehicle 4", but the authors\' `Compare_SI.py` '
+            f"scores their first follower model, vehicle {PlatoonConfig().cav + 1} here: "
+            "`paper_vehicle_4` may belong to either follower column.",
+            "",
+            markdown_table(cols, rows, lambda x: f"{x:.2e}" if isinstance(x, float) else str(x)),
+            "",
+        ]
+    )
