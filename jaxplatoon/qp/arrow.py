@@ -18,9 +18,10 @@ The Newton matrix ``Q + G' diag(w) G`` (``w = z / s``) is an arrowhead:
 ``H_xx = q0 + sum a^2 w``, ``H_xr = a e w``, ``H_rr = d + e^2 w``. Eliminating the
 private variables leaves one scalar equation for ``dx``, with the Schur complement
 ``q0 + sum a^2 w d / H_rr`` (a sum of positive terms, no cancellation), and one division
-per row for ``dy``. The method is Mehrotra's predictor-corrector, as in the generic
-:mod:`jaxplatoon.qp.ipm`: CVXOPT-style start, 95 % steps to the boundary, converged or
-failing lanes frozen, the lowest-residual iterate returned.
+per row for ``dy``. The method is :mod:`jaxplatoon.qp.mehrotra`'s predictor-corrector on
+this structure (:func:`structure`), the same loop as the dense :mod:`jaxplatoon.qp.ipm`'s:
+CVXOPT-style start, 95 % steps to the boundary, converged or failing lanes frozen, the
+lowest-residual iterate returned.
 
 Finishing: :func:`polish` solves the equality-constrained QP on the rows the IPM found
 active in closed form and keeps it where it is primal feasible with non-negative
@@ -41,9 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxplatoon.qp import mehrotra
 from jaxplatoon.qp.ipm import IPMInfo, default_tol  # the same KKT tolerance as the dense IPM
-
-STEP_FRACTION = 0.95
 
 
 class ArrowQP(NamedTuple):
@@ -81,127 +81,40 @@ def _arrow_solve(fac, rx, ry):
     return dx, (ry - h_xr * dx) * inv_rr
 
 
-def _step_ratio(v, dv):
-    """Per row, the largest alpha keeping v + alpha dv >= 0 (1 where dv >= 0)."""
-    return jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), 1.0)
-
-
-def _max_step(s, ds, z, dz):
-    """Largest alpha in (0, 1] keeping s + alpha ds >= 0 and z + alpha dz >= 0."""
-    ratio = jnp.minimum(_step_ratio(s, ds), _step_ratio(z, dz))
-    return jnp.minimum(1.0, jnp.min(ratio, 0))
-
-
-def _residuals(qp, x, y, s, z, scale):
-    """KKT residuals and the scaled residual; the latter is inf where s or z is not
-    positive (a point outside the interior)."""
-    gx_, gy_ = _gt(qp, z)
-    rx = qp.q0 * x + gx_
-    ry = qp.d * y + gy_
-    rz = _gx(qp, x, y) + s - qp.h
-    mu = jnp.mean(s * z, 0)
-    row = jnp.where((s > 0) & (z > 0), jnp.maximum(jnp.abs(ry), jnp.abs(rz)), jnp.inf)
-    r_inf = jnp.maximum(jnp.abs(rx), jnp.max(row, 0))
-    return (rx, ry, rz, mu), jnp.maximum(r_inf, mu) / scale
-
-
-class _State(NamedTuple):
-    it: tuple  # (x, y, s, z)
-    kkt: tuple  # (rx, ry, rz, mu) at it
-    res: jax.Array
-    best: tuple  # (x, y, s, z, res) of the lowest-residual iterate
-    k: jax.Array
-    done: jax.Array
-
-
-def _iteration(qp, scale, tol, st: _State) -> _State:
-    x, y, s, z = st.it
-    rx, ry, rz, mu = st.kkt
-    inv_s = 1.0 / s
-    fac = _factor(qp, z * inv_s)
-
-    def newton(rc):
-        # Z ds + S dz = -rc,  Q d(x,y) + G'dz = -(rx, ry),  G d(x,y) + ds = -rz
-        tx, ty = _gt(qp, (rc - z * rz) * inv_s)
-        dx, dy = _arrow_solve(fac, tx - rx, ty - ry)
-        ds = -rz - _gx(qp, dx, dy)
-        dz = (-rc - z * ds) * inv_s
-        return dx, dy, ds, dz
-
-    _, _, ds_a, dz_a = newton(s * z)  # predictor (affine scaling)
-    alpha_a = _max_step(s, ds_a, z, dz_a)
-    mu_aff = jnp.mean((s + alpha_a * ds_a) * (z + alpha_a * dz_a), 0)
-    sigma = jnp.clip(mu_aff / mu, 0.0, 1.0) ** 3
-    dx, dy, ds, dz = newton(s * z + ds_a * dz_a - sigma * mu)  # corrector
-    alpha = STEP_FRACTION * _max_step(s, ds, z, dz)
-    new = (x + alpha * dx, y + alpha * dy, s + alpha * ds, z + alpha * dz)
-    kkt_n, res_n = _residuals(qp, *new, scale)
-    ok = jnp.isfinite(res_n)
-    keep = st.done | ~ok  # frozen lanes: converged, or the step would leave the interior
-
-    def sel(n, o):
-        return jnp.where(keep, o, n)
-
-    it = jax.tree.map(sel, new, st.it)
-    kkt = jax.tree.map(sel, kkt_n, st.kkt)
-    res = jnp.where(keep, st.res, res_n)
-    better = res < st.best[-1]
-
-    def pick(n, o):
-        return jnp.where(better, n, o)
-
-    best = (*jax.tree.map(pick, it, st.best[:-1]), jnp.minimum(res, st.best[-1]))
-    done = st.done | ~ok | (res <= tol)
-    return _State(it, kkt, res, best, st.k + (~keep).astype(jnp.int32), done)
-
-
-def _initial_point(qp):
-    """CVXOPT-style start: the least-squares point of ``G [x; y] = h`` (w = 1), then s and
-    z shifted into the interior."""
-    x, y = _arrow_solve(_factor(qp, jnp.ones_like(qp.h)), *_gt(qp, qp.h))
-    s = qp.h - _gx(qp, x, y)
-
-    def shift(v):
-        lo = jnp.min(v, 0, keepdims=True)
-        return jnp.where(lo <= 0, v - lo + 1.0, v)
-
-    return x, y, shift(s), shift(-s)
+def structure(qp: ArrowQP) -> mehrotra.Structure:
+    """The arrowhead QP as the KKT structure of :mod:`jaxplatoon.qp.mehrotra`: the
+    variable is ``(x, y)``, the Newton step :func:`_arrow_solve`."""
+    return mehrotra.Structure(
+        h=qp.h,
+        gx=lambda v: _gx(qp, *v),
+        gt=lambda v: _gt(qp, v),
+        grad=lambda v: (qp.q0 * v[0], qp.d * v[1]),
+        factor=lambda w: _factor(qp, w),
+        solve=lambda fac, r: _arrow_solve(fac, *r),
+        start_rhs=_gt(qp, qp.h),
+        scale=1.0 + jnp.max(jnp.abs(qp.h), 0),
+    )
 
 
 def _loop(qp: ArrowQP, max_iter: int, tol: float, unroll: int, finish_early: bool):
     """The IPM and its polish on rows-first data, not differentiated: ``(x, y, s, z,
     iterations, residual, active, polish_valid, x_polished, y_polished)``, the polished
     point being the IPM's where the polish is not valid."""
-    scale = 1.0 + jnp.max(jnp.abs(qp.h), 0)
-    it = _initial_point(qp)
-    kkt, res = _residuals(qp, *it, scale)
-    st = _State(it, kkt, res, (*it, res), jnp.zeros(res.shape, jnp.int32), res <= tol)
+    search = start = None
+    if finish_early:  # the active-set search after every trip finishes lanes early
 
-    def body(carry):
-        st, trips, _ = carry
-        for _ in range(unroll):
-            st = _iteration(qp, scale, tol, st)
-        found = ()
-        if finish_early:
-            found = _search(qp, st.best[3], st.best[2])
-            st = st._replace(done=st.done | found[1])
-        return st, trips + 1, found
+        def search(best):
+            _, s, z, _ = best
+            return _search(qp, z, s)
 
-    def cond(carry):
-        st, trips, _ = carry
-        return jnp.any(~st.done) & (trips * unroll < max_iter)
+        def start(best):  # before any trip: the IPM's own rows and no valid polish
+            (x0, y0), s0, z0, res0 = best
+            return z0 > s0, jnp.zeros(res0.shape, bool), x0, y0
 
-    found = ()
-    if finish_early:
-        # the search of the last trip is on the final best iterate (a frozen lane's best
-        # does not move), so it is carried out of the loop instead of run again after it;
-        # before any trip: the IPM's own rows and no valid polish
-        x0, y0, s0, z0, _ = st.best
-        found = (z0 > s0, jnp.zeros(res.shape, bool), x0, y0)
-    st, _, found = jax.lax.while_loop(cond, body, (st, jnp.int32(0), found))
-    x, y, s, z, res = st.best  # the iterate with the lowest residual, usually the last
+    best, k, found = mehrotra.solve(structure(qp), max_iter, tol, unroll, search, start)
+    (x, y), s, z, res = best  # the iterate with the lowest residual, usually the last
     active, valid, xp, yp = found if finish_early else _search(qp, z, s)
-    return x, y, s, z, st.k, res, active, valid, jnp.where(valid, xp, x), jnp.where(valid, yp, y)
+    return x, y, s, z, k, res, active, valid, jnp.where(valid, xp, x), jnp.where(valid, yp, y)
 
 
 BLOCK_LANES = 1024  # problems per while loop under vmap; larger batches go block by block

@@ -1,17 +1,13 @@
 """A primal-dual interior-point method for small dense QPs, written for vmap.
 
 Solves ``min 1/2 x'Qx + q'x  s.t.  G x <= h`` with Q symmetric positive definite, x of a
-small fixed size m and p inequality constraints. Mehrotra predictor-corrector on the
-slack form ``G x + s = h, s >= 0, z >= 0``; each Newton step reduces to
-``(Q + G' diag(z/s) G) dx = r``, an m x m SPD system solved by an unrolled Cholesky
-factorisation. Every quantity is held as a Python list of scalars, so under ``vmap`` all
-arithmetic runs on per-entry (B,) vectors: no batched small matmuls, no LAPACK call.
-
-The loop is a ``lax.while_loop`` whose body performs ``unroll`` iterations; a lane that
-has converged (or whose step would leave the interior) is frozen, so iterating past
-convergence cannot drive s and z to zero, and the lowest-residual iterate is returned
-(float32 round-off can make late iterations worse). Steps go 95 % of the way to the
-boundary: at 99 % plain Mehrotra was seen to cycle between the two actuator bounds.
+small fixed size m and p inequality constraints, by the predictor-corrector loop of
+:mod:`jaxplatoon.qp.mehrotra` on a dense structure (:func:`_structure`): each Newton step
+reduces to ``(Q + G' diag(z/s) G) dx = r``, an m x m SPD system solved by an unrolled
+Cholesky factorisation (:mod:`jaxplatoon.qp.linalg`). The variable is a Python list of
+scalars, so under ``vmap`` all arithmetic runs on per-entry (B,) vectors: no batched small
+matmuls, no LAPACK call. It is the independent second opinion on the safety layer's
+structured solver (:mod:`jaxplatoon.qp.arrow`) in the tests.
 
 Gradients: a ``jax.custom_vjp`` differentiates the KKT conditions at the solution
 (paper eq. "derivative of KKT"): with ``H = Q + G' diag(z/s) G`` and ``a = H^{-1} g``,
@@ -27,7 +23,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-STEP_FRACTION = 0.95  # fraction of the step to the boundary
+from jaxplatoon.qp import mehrotra
+from jaxplatoon.qp.linalg import cho_solve, cholesky, matvec, normal_matrix, rmatvec, rows
 
 
 class IPMInfo(NamedTuple):
@@ -40,178 +37,40 @@ class IPMInfo(NamedTuple):
     s: jax.Array  # (p,) slacks h - G x
 
 
-# ---- small dense linear algebra on lists of scalars -------------------------------------
-
-
-def _rows(A, m, k):
-    return [[A[i, j] for j in range(k)] for i in range(m)]
-
-
-def _matvec(A, x):
-    return [sum(a * xi for a, xi in zip(row, x, strict=True)) for row in A]
-
-
-def _rmatvec(A, y):  # A' y
-    k = len(A[0])
-    return [sum(A[i][j] * y[i] for i in range(len(A))) for j in range(k)]
-
-
 def _cholesky(H):
-    """Lower-triangular L with L L' = H (H SPD), unrolled."""
-    m = len(H)
-    L = [[None] * m for _ in range(m)]
-    for j in range(m):
-        d = H[j][j] - sum(L[j][k] * L[j][k] for k in range(j))
-        L[j][j] = jnp.sqrt(jnp.maximum(d, jnp.finfo(d.dtype).tiny))
-        inv = 1.0 / L[j][j]
-        for i in range(j + 1, m):
-            L[i][j] = (H[i][j] - sum(L[i][k] * L[j][k] for k in range(j))) * inv
-    return L
+    """The Newton matrices' factor: pivots held at the smallest normal number."""
+    return cholesky(H, floor=True)
 
 
-def _cho_solve(L, b):
-    m = len(L)
-    y = [None] * m
-    for i in range(m):
-        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
-    x = [None] * m
-    for i in reversed(range(m)):
-        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, m))) / L[i][i]
-    return x
+def _structure(Q, q, G, h) -> mehrotra.Structure:
+    """The dense QP as the KKT structure of :mod:`jaxplatoon.qp.mehrotra`: the variable a
+    list of m scalars, the Newton step an unrolled Cholesky solve."""
+    m, p = q.shape[-1], h.shape[-1]
+    Qe, Ge = rows(Q, m, m), rows(G, p, m)
+    qe = [q[i] for i in range(m)]
 
+    def split(v):  # a (p,) row vector as p scalars
+        return [v[i] for i in range(p)]
 
-def _normal_matrix(Qe, Ge, w):
-    """Q + G' diag(w) G as a list of lists."""
-    m, p = len(Qe), len(Ge)
-    return [
-        [Qe[i][j] + sum(Ge[r][i] * w[r] * Ge[r][j] for r in range(p)) for j in range(m)]
-        for i in range(m)
-    ]
-
-
-def _max_step(v, dv):
-    """Largest alpha in (0, 1] keeping v + alpha dv >= 0."""
-    alpha = jnp.ones_like(v[0])
-    for vi, di in zip(v, dv, strict=True):
-        alpha = jnp.where(di < 0, jnp.minimum(alpha, -vi / jnp.where(di < 0, di, -1.0)), alpha)
-    return alpha
-
-
-# ---- the solver ----------------------------------------------------------------------------
-
-
-class _State(NamedTuple):
-    x: list
-    s: list
-    z: list
-    k: jax.Array
-    done: jax.Array
-    res: jax.Array
-    best: tuple  # (x, s, z, res) of the lowest-residual iterate so far
-    kkt: tuple  # (rx, rz, mu) at (x, s, z)
-
-
-def _residuals(Qe, qe, Ge, he, x, s, z, scale):
-    rx = [a + b + c for a, b, c in zip(_matvec(Qe, x), qe, _rmatvec(Ge, z), strict=True)]
-    rz = [a + b - c for a, b, c in zip(_matvec(Ge, x), s, he, strict=True)]
-    mu = sum(si * zi for si, zi in zip(s, z, strict=True)) / len(s)
-    r_inf = functools.reduce(jnp.maximum, [jnp.abs(r) for r in rx + rz])
-    return rx, rz, mu, jnp.maximum(r_inf, mu) / scale
-
-
-def _iteration(Qe, qe, Ge, he, scale, tol, st: _State) -> _State:
-    x, s, z = st.x, st.s, st.z
-    rx, rz, mu = st.kkt
-    w = [zi / si for zi, si in zip(z, s, strict=True)]
-    L = _cholesky(_normal_matrix(Qe, Ge, w))
-
-    def newton(rc):
-        # Z ds + S dz = -rc,  Q dx + G'dz = -rx,  G dx + ds = -rz
-        t = [(rci - zi * rzi) / si for rci, zi, rzi, si in zip(rc, z, rz, s, strict=True)]
-        rhs = [-a + b for a, b in zip(rx, _rmatvec(Ge, t), strict=True)]
-        dx = _cho_solve(L, rhs)
-        ds = [-a - b for a, b in zip(rz, _matvec(Ge, dx), strict=True)]
-        dz = [(-rci - zi * dsi) / si for rci, zi, dsi, si in zip(rc, z, ds, s, strict=True)]
-        return dx, ds, dz
-
-    # predictor (affine scaling)
-    rc_aff = [si * zi for si, zi in zip(s, z, strict=True)]
-    dx_a, ds_a, dz_a = newton(rc_aff)
-    alpha_a = jnp.minimum(_max_step(s, ds_a), _max_step(z, dz_a))
-    mu_aff = sum(
-        (si + alpha_a * dsi) * (zi + alpha_a * dzi)
-        for si, dsi, zi, dzi in zip(s, ds_a, z, dz_a, strict=True)
-    ) / len(s)
-    sigma = jnp.clip(mu_aff / mu, 0.0, 1.0) ** 3
-    # corrector (centering + second-order term)
-    rc = [
-        si * zi + dsi * dzi - sigma * mu for si, zi, dsi, dzi in zip(s, z, ds_a, dz_a, strict=True)
-    ]
-    dx, ds, dz = newton(rc)
-    alpha = jnp.minimum(1.0, STEP_FRACTION * jnp.minimum(_max_step(s, ds), _max_step(z, dz)))
-    x_n = [a + alpha * b for a, b in zip(x, dx, strict=True)]
-    s_n = [a + alpha * b for a, b in zip(s, ds, strict=True)]
-    z_n = [a + alpha * b for a, b in zip(z, dz, strict=True)]
-    rx_n, rz_n, mu_n, res_n = _residuals(Qe, qe, Ge, he, x_n, s_n, z_n, scale)
-    ok = functools.reduce(
-        jnp.logical_and, [jnp.isfinite(v) & (v > 0) for v in s_n + z_n] + [jnp.isfinite(res_n)]
+    return mehrotra.Structure(
+        h=h,
+        gx=lambda x: jnp.stack(matvec(Ge, x)),
+        gt=lambda v: rmatvec(Ge, split(v)),
+        grad=lambda x: [a + b for a, b in zip(matvec(Qe, x), qe, strict=True)],
+        factor=lambda w: _cholesky(normal_matrix(Qe, Ge, split(w))),
+        solve=cho_solve,
+        start_rhs=[-a + b for a, b in zip(qe, rmatvec(Ge, split(h)), strict=True)],
+        scale=1.0 + jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(h))),
     )
-    keep = st.done | ~ok  # frozen lanes: converged, or the step would leave the interior
-
-    def sel(new, old):
-        return [jnp.where(keep, o, nw) for nw, o in zip(new, old, strict=True)]
-
-    res = jnp.where(keep, st.res, res_n)
-    done = st.done | ~ok | (res <= tol)
-    bx, bs, bz, bres = st.best
-    better = res < bres
-
-    def pick(new, old):
-        return [jnp.where(better, nw, o) for nw, o in zip(new, old, strict=True)]
-
-    x_k, s_k, z_k = sel(x_n, x), sel(s_n, s), sel(z_n, z)
-    best = (pick(x_k, bx), pick(s_k, bs), pick(z_k, bz), jnp.minimum(res, bres))
-    kkt = (sel(rx_n, rx), sel(rz_n, rz), jnp.where(keep, mu, mu_n))
-    return _State(x_k, s_k, z_k, st.k + (~keep).astype(jnp.int32), done, res, best, kkt)
-
-
-def _initial_point(Qe, qe, Ge, he):
-    """CVXOPT-style start: least-squares x, then s and z shifted into the interior."""
-    ones = [jnp.ones_like(h) for h in he]
-    L = _cholesky(_normal_matrix(Qe, Ge, ones))
-    x = _cho_solve(L, [-a + b for a, b in zip(qe, _rmatvec(Ge, he), strict=True)])
-    s = [h - g for h, g in zip(he, _matvec(Ge, x), strict=True)]
-    z = [-si for si in s]
-
-    def shift(v):
-        lo = functools.reduce(jnp.minimum, v)
-        return [jnp.where(lo <= 0, vi - lo + 1.0, vi) for vi in v]
-
-    return x, shift(s), shift(z)
 
 
 def _solve(Q, q, G, h, max_iter: int, tol: float, unroll: int):
-    m, p = q.shape[-1], h.shape[-1]
-    Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
-    qe, he = [q[i] for i in range(m)], [h[i] for i in range(p)]
-    scale = 1.0 + jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(h)))
-    x, s, z = _initial_point(Qe, qe, Ge, he)
-    rx, rz, mu, res = _residuals(Qe, qe, Ge, he, x, s, z, scale)
-    st = _State(x, s, z, jnp.int32(0), res <= tol, res, (x, s, z, res), (rx, rz, mu))
+    best, k, _ = mehrotra.solve(_structure(Q, q, G, h), max_iter, tol, unroll)
+    bx, bs, bz, bres = best  # the iterate with the lowest residual, usually the last
+    return jnp.stack(bx), IPMInfo(bres <= tol, k, bres, bz, bs)
 
-    def body(carry):
-        st, trips = carry
-        for _ in range(unroll):
-            st = _iteration(Qe, qe, Ge, he, scale, tol, st)
-        return st, trips + 1
 
-    def cond(carry):
-        st, trips = carry
-        return (~st.done) & (trips * unroll < max_iter)
-
-    st, _ = jax.lax.while_loop(cond, body, (st, jnp.int32(0)))
-    bx, bs, bz, bres = st.best  # the iterate with the lowest residual, usually the last
-    return jnp.stack(bx), IPMInfo(bres <= tol, st.k, bres, jnp.stack(bz), jnp.stack(bs))
+# ---- the active-set polish ----------------------------------------------------------------
 
 
 def _range_space(Qe, Ge, active, eps):
@@ -220,7 +79,7 @@ def _range_space(Qe, Ge, active, eps):
     (regularised, identity on the inactive ones)."""
     m, p = len(Qe), len(Ge)
     Lq = _cholesky(Qe)
-    qinv_gt = [_cho_solve(Lq, Ge[r]) for r in range(p)]  # Q^-1 G_r'
+    qinv_gt = [cho_solve(Lq, Ge[r]) for r in range(p)]  # Q^-1 G_r'
     M = [[sum(Ge[i][k] * qinv_gt[j][k] for k in range(m)) for j in range(p)] for i in range(p)]
     A = [[jnp.where(active[i] & active[j], M[i][j], 0.0) for j in range(p)] for i in range(p)]
     # Regularised factor (duplicate active rows make A singular); solves refine against the
@@ -244,7 +103,7 @@ def _active_solve(A, La, active, rhs, sweeps=3):
             jnp.where(active[i], rhs[i] - sum(A[i][j] * y[j] for j in range(p)), 0.0)
             for i in range(p)
         ]
-        return [a + b for a, b in zip(y, _cho_solve(La, r), strict=True)]
+        return [a + b for a, b in zip(y, cho_solve(La, r), strict=True)]
 
     return jax.lax.fori_loop(0, sweeps + 1, sweep, [jnp.zeros_like(r) for r in rhs])
 
@@ -260,7 +119,7 @@ def _equality_qp(Qe, qe, Ge, he, active, eps, refinements=2):
 
     def solve(r_x, r_h):
         """``[Q G_A'; G_A 0] [x; lam] = [-r_x; r_h]`` (lam = 0 off the active set)."""
-        qinv_r = _cho_solve(Lq, r_x)
+        qinv_r = cho_solve(Lq, r_x)
         rhs = [-r_h[i] - sum(Ge[i][k] * qinv_r[k] for k in range(m)) for i in range(p)]
         lam = _active_solve(A, La, active, rhs)
         return [-(qinv_r[k] + sum(qinv_gt[r][k] * lam[r] for r in range(p))) for k in range(m)], lam
@@ -269,10 +128,10 @@ def _equality_qp(Qe, qe, Ge, he, active, eps, refinements=2):
         # from x = 0, lam = 0 the first trip is the plain solve of (q, h)
         x, lam = carry
         lam_a = [jnp.where(active[i], lam[i], 0.0) for i in range(p)]
-        r_x = [a + b + c for a, b, c in zip(_matvec(Qe, x), qe, _rmatvec(Ge, lam_a), strict=True)]
+        r_x = [a + b + c for a, b, c in zip(matvec(Qe, x), qe, rmatvec(Ge, lam_a), strict=True)]
         r_h = [
             jnp.where(active[i], hh - g, 0.0)
-            for i, (g, hh) in enumerate(zip(_matvec(Ge, x), he, strict=True))
+            for i, (g, hh) in enumerate(zip(matvec(Ge, x), he, strict=True))
         ]
         dx, dlam = solve(r_x, r_h)
         return [a + b for a, b in zip(x, dx, strict=True)], [
@@ -319,7 +178,7 @@ def _polish(Q, q, G, h, z, s, refinements):
     """
     m, p = q.shape[-1], h.shape[-1]
     eps = jnp.finfo(q.dtype).eps
-    Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
+    Qe, Ge = rows(Q, m, m), rows(G, p, m)
     qe, he = [q[i] for i in range(m)], [h[i] for i in range(p)]
     scale = 1.0 + jnp.maximum(jnp.max(jnp.abs(q)), jnp.max(jnp.abs(h)))
     tol = 32 * eps * scale
@@ -331,7 +190,7 @@ def _polish(Q, q, G, h, z, s, refinements):
         # when the result is valid, so the set returned is the one x was solved on)
         active = carry[3]
         x, lam = _equality_qp(Qe, qe, Ge, he, active, eps)
-        gx = _matvec(Ge, x)
+        gx = matvec(Ge, x)
         violated = [gx[i] > he[i] + tol for i in range(p)]
         negative = [lam[i] < -tol for i in range(p)]
         off_plane = [active[i] & (jnp.abs(gx[i] - he[i]) > tol) for i in range(p)]
@@ -380,12 +239,12 @@ def _polish_bwd(refinements, res, cts):
     g = cts[0]
     m, p = x.shape[-1], lam.shape[-1]
     eps = jnp.finfo(x.dtype).eps
-    Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
+    Qe, Ge = rows(Q, m, m), rows(G, p, m)
     act = [active[i] for i in range(p)]
     Lq, qinv_gt, A, La = _range_space(Qe, Ge, act, eps)
-    qinv_g = _cho_solve(Lq, [g[i] for i in range(m)])
+    qinv_g = cho_solve(Lq, [g[i] for i in range(m)])
     # b = (G_A Q^-1 G_A')^-1 G_A Q^-1 g,  a = Q^-1 (g - G_A' b)
-    b = _active_solve(A, La, act, _matvec(Ge, qinv_g))
+    b = _active_solve(A, La, act, matvec(Ge, qinv_g))
     a = [qinv_g[k] - sum(qinv_gt[r][k] * b[r] for r in range(p)) for k in range(m)]
     a, b = jnp.stack(a), jnp.stack(b)
     lam_a = jnp.where(active, lam, 0.0)
@@ -432,13 +291,13 @@ def _bwd(max_iter, tol, unroll, res, cts):
     Q, G, x, z, s = res
     g = cts[0]
     m, p = x.shape[-1], s.shape[-1]
-    Qe, Ge = _rows(Q, m, m), _rows(G, p, m)
+    Qe, Ge = rows(Q, m, m), rows(G, p, m)
     tiny = jnp.finfo(s.dtype).tiny
     w_max = 1.0 / jnp.finfo(s.dtype).eps ** 2
     w = [jnp.minimum(z[i] / jnp.maximum(s[i], tiny), w_max) for i in range(p)]
-    L = _cholesky(_normal_matrix(Qe, Ge, w))
-    a = _cho_solve(L, [g[i] for i in range(m)])
-    Ga = _matvec(Ge, a)
+    L = _cholesky(normal_matrix(Qe, Ge, w))
+    a = cho_solve(L, [g[i] for i in range(m)])
+    Ga = matvec(Ge, a)
     zb = [w[i] * Ga[i] for i in range(p)]  # z * b with b = (G a)/s
     a, zb = jnp.stack(a), jnp.stack(zb)
     dQ = -0.5 * (jnp.outer(a, x) + jnp.outer(x, a))

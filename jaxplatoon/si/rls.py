@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxplatoon.config import require
+from jaxplatoon.qp.linalg import cholesky, rows
 from jaxplatoon.si.base import Estimator, model_estimator
 
 
@@ -60,12 +61,7 @@ def spd_inverse(A: jax.Array) -> jax.Array:
     rejects.
     """
     k = A.shape[-1]
-    a = [[A[..., i, j] for j in range(k)] for i in range(k)]
-    L = [[None] * k for _ in range(k)]
-    for j in range(k):
-        L[j][j] = jnp.sqrt(a[j][j] - sum(L[j][m] ** 2 for m in range(j)))
-        for i in range(j + 1, k):
-            L[i][j] = (a[i][j] - sum(L[i][m] * L[j][m] for m in range(j))) / L[j][j]
+    L = cholesky(rows(A, k, k))
     M = [[None] * k for _ in range(k)]  # M = L^-1, lower triangular
     for i in range(k):
         M[i][i] = 1.0 / L[i][i]

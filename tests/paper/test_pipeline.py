@@ -1,0 +1,150 @@
+"""The reproduction (``jaxplatoon.paper``): its training stage (seed i is ``train --seed i``
+bit for bit; a reproduction killed in training resumes from its last checkpoint), every
+stage at the smoke budget, and the report's refusal of incomplete inputs."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxplatoon.paper import ablation, claims
+from jaxplatoon.paper import pipeline as reproduce
+from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.run import train_run
+
+CFG = TrainConfig(
+    controller="safe_rl_si",
+    num_envs=4,
+    num_steps=16,
+    total_timesteps=3 * 4 * 16,
+    update_epochs=1,
+    num_minibatches=2,
+    updates_per_chunk=1,
+)
+
+
+def _leaves(tree):
+    def host(x):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
+        return np.asarray(x)
+
+    return [host(x) for x in jax.tree.leaves(tree)]
+
+
+def _member(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory):
+    """``train --seed 1`` of CFG: its runner and metric rows."""
+    return train_run(
+        CFG, tmp_path_factory.mktemp("train"), seed=1, report=lambda m: None,
+
+    )  # fmt: skip
+
+
+def test_seed_i_is_train_seed_i_bit_for_bit(tmp_path, single):
+    runner, metrics = reproduce._train_one(CFG, 2, tmp_path / "run", lambda m: None)
+    one, rows = single
+    for a, b in zip(_leaves(_member(runner, 1)), _leaves(one), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for key in ("mean_return", "policy_loss", "min_h_cav", "correction_mean"):
+        np.testing.assert_array_equal(metrics[key][1], [r[key] for r in rows])
+    assert metrics["mean_return"].shape == (2, CFG.num_updates)
+
+
+def test_killed_reproduction_resumes_from_its_last_checkpoint(tmp_path, single):
+    run_dir, events = tmp_path / "run", []
+    assert reproduce._train_one(CFG, 2, run_dir, events.append, stop_after_updates=2) is None
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir())[-1].endswith("2")
+    runner, metrics = reproduce._train_one(CFG, 2, run_dir, events.append)
+    assert any("resumed" in e and "update 2/3" in e for e in events), events
+    assert not any("superseded" in e for e in events)
+    # the resumed run ends where an uninterrupted one does
+    for a, b in zip(_leaves(_member(runner, 1)), _leaves(single[0]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # a complete run is reused, not retrained
+    events.clear()
+    again, _ = reproduce._train_one(CFG, 2, run_dir, events.append)
+    assert not any("update" in e and "steps/s" in e for e in events), events
+    for a, b in zip(_leaves(again), _leaves(runner), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_directory_of_another_configuration_is_set_aside(tmp_path):
+    run_dir, events = tmp_path / "run", []
+    small = CFG.replace(total_timesteps=CFG.batch_size)
+    reproduce._train_one(small, 2, run_dir, events.append)
+    reproduce._train_one(small.replace(lr=1e-4), 2, run_dir, events.append)
+    aside = [p for p in tmp_path.iterdir() if ".superseded-" in p.name]
+    assert len(aside) == 1 and (aside[0] / "sweep.json").exists()
+    assert any("a different configuration" in e for e in events)
+
+
+def test_the_report_refuses_incomplete_inputs_and_writes_nothing(tmp_path):
+    with pytest.raises(ValueError, match="lacks \\['machine'"):
+        reproduce.write_report({}, tmp_path)
+    partial = {k: {} for k in claims.REQUIRED}
+    with pytest.raises(ValueError, match="curves lack 'ppo'"):
+        reproduce.write_report(partial, tmp_path)
+    assert not (tmp_path / "REPORT.md").exists()
+
+
+def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_path):
+    """``make reproduce ARGS=--smoke``: every stage at a tiny budget; a second run reuses
+    the trained controllers instead of training them again."""
+    log = []
+    metrics = reproduce.reproduce(tmp_path, reproduce.SMOKE, report=log.append)
+    figures = {
+        "training_reward.png",
+        "si_vs_rls.png",
+        "safety_region_S1.png",
+        "safety_region_S2.png",
+        "cbf_S1.png",
+        "cbf_S2.png",
+        "states_S1_hdv1_brakes.png",
+        "states_S2_hdv3_surges.png",
+        "states_S2_hdv4_surges.png",
+        "ablation.png",
+    }
+    for name in figures:
+        assert (tmp_path / "figures" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    assert set(json.loads((tmp_path / "metrics.json").read_text())) >= set(claims.REQUIRED)
+    report = (tmp_path / "REPORT.md").read_text()
+    rows = claims.table(metrics)
+    assert len(rows) == 9 and all(r["holds"] in ("yes", "no", "direction only") for r in rows)
+    for r in rows:
+        assert r["claim"] in report
+    for stage in ("train", "ablation", "analyses", "figures"):
+        assert f"{stage} " in report
+    # the coupling ablation: a row per variant, with PPO of the same reward as baseline
+    abl = metrics["ablation"]
+    assert "## Coupling ablation" in report and abl["chosen"] in abl["variants"]
+    assert len(abl["variants"]) == len(reproduce.SMOKE.ablation)
+    for name, row in abl["variants"].items():
+        assert name in report and len(row["return"]) == reproduce.SMOKE.seeds
+        assert set(row["verdict"]) == {*ablation.SAFETY, "return", "correction"}
+    assert any("update 6/6" in line for line in log)
+    # a second run reuses each complete training run: restored, not retrained
+    log.clear()
+    rc = reproduce.SMOKE
+    for name in reproduce.TRAINED:
+        cfg = rc.train.replace(controller=name)
+        runner, m = reproduce._train_one(cfg, rc.seeds, tmp_path / "runs" / name, log.append)
+        ret = np.where(m["episodes"] > 0, m["mean_return"], np.nan)
+        np.testing.assert_array_equal(ret, metrics["curves"][name]["mean_return"])
+        assert jax.tree.leaves(runner.agent)[0].shape[0] == rc.seeds
+    assert sum("reusing the complete run" in line for line in log) == 3
+    assert not any("update" in line and "steps/s" in line for line in log)
+    # a run that cannot be trusted (damaged spec) is set aside, kept, and trained again
+    (tmp_path / "runs" / "ppo" / "sweep.json").write_text("{damaged")
+    log.clear()
+    ppo_dir = tmp_path / "runs" / "ppo"
+    reproduce._train_one(rc.train.replace(controller="ppo"), rc.seeds, ppo_dir, log.append)
+    aside = list((tmp_path / "runs").glob("ppo.superseded-*"))
+    assert len(aside) == 1 and (aside[0] / "metrics.jsonl").exists(), log
+    assert any("unreadable sweep.json" in line and "moved it to" in line for line in log), log
+    assert (ppo_dir / "status.json").exists() and any("update 6/6" in line for line in log)
