@@ -49,7 +49,7 @@ CHOICES = {
     "controller": LEARNING_CONTROLLERS,
     "qp_method": FILTER_METHODS,
     "estimator": ESTIMATORS,
-    "coupling": COUPLINGS,
+    "coupling": tuple(COUPLINGS),
 }
 ALIASES = {"qp_method": ("--qp",)}
 METAVARS = {"nominal_alphas": ("A1", "A2", "A3")}

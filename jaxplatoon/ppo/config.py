@@ -25,7 +25,15 @@ from jaxplatoon.si.learned import LearnedSIConfig
 #   so it cannot buy a smaller correction by weakening the constraints.
 # - "reward_penalty": consistent, with correction_weight * (u - a)^2 subtracted from the
 #   learning reward (the layer's correction of the executed sample costs return).
-COUPLINGS = ("consistent", "authors", "mean_penalty", "mean_penalty_actor", "reward_penalty")
+# Each coupling as data: whether the update scores the executed action, and the Hyper
+# field its correction_weight goes to (None: no penalty).
+COUPLINGS = {
+    "consistent": (False, None),
+    "authors": (True, None),
+    "mean_penalty": (False, "correction_loss"),
+    "mean_penalty_actor": (False, "correction_loss_actor"),
+    "reward_penalty": (False, "correction_reward"),
+}
 
 
 @dataclass(frozen=True)
@@ -112,7 +120,7 @@ class TrainConfig:
         )
         need(self.init_k_feas > 0, "init_k_feas", "> 0")
         need(self.slack_weight > 0, "slack_weight", "> 0")
-        need(self.coupling in COUPLINGS, "coupling", f"one of {COUPLINGS}")
+        need(self.coupling in COUPLINGS, "coupling", f"one of {tuple(COUPLINGS)}")
         need(self.correction_weight >= 0, "correction_weight", ">= 0")
         shared_learned = self.estimator_kind == "learned" and not self.platoon.heterogeneous
         need(

@@ -31,7 +31,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.train import RunnerState, components
+from jaxplatoon.ppo.train import RunnerState
 
 AXIS = "platoons"
 MEMBERS = "members"
@@ -51,14 +51,13 @@ def runner_shardings(config: TrainConfig, mesh: Mesh, runner: RunnerState) -> Ru
         raise ValueError(
             f"num_envs = {config.num_envs} platoons do not split evenly over {n_dev} devices"
         )
-    c = components(config)
     split = NamedSharding(mesh, PartitionSpec(AXIS))
     whole = NamedSharding(mesh, PartitionSpec())
 
     def on(tree, sharded: bool):
         return jax.tree.map(lambda _: split if sharded else whole, tree)
 
-    per_platoon_si = c.estimator.platoon_axis == 0
+    per_platoon_si = config.platoon.heterogeneous  # one SI model per platoon (components)
     return RunnerState(
         agent=on(runner.agent, False),
         opt_state=on(runner.opt_state, False),

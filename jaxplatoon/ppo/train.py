@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import optax
 
 from jaxplatoon import env, safety, si
-from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.config import COUPLINGS, TrainConfig
 from jaxplatoon.ppo.losses import gae, ppo_loss
 from jaxplatoon.ppo.networks import Actor, Critic
 
@@ -116,12 +116,11 @@ def coupling_values(coupling: str, weight: float) -> dict:
     E[(mu_s - mu)^2] in the loss), ``correction_loss_actor`` (the same with the layer's
     gains held fixed in it) and ``correction_reward`` (the weight of (u - a)^2 subtracted
     from the learning reward)."""
-    return {
-        "store_executed": 1.0 if coupling == "authors" else 0.0,
-        "correction_loss": float(weight) if coupling == "mean_penalty" else 0.0,
-        "correction_loss_actor": float(weight) if coupling == "mean_penalty_actor" else 0.0,
-        "correction_reward": float(weight) if coupling == "reward_penalty" else 0.0,
-    }
+    store_executed, penalty = COUPLINGS[coupling]
+    values = dict.fromkeys(("correction_loss", "correction_loss_actor", "correction_reward"), 0.0)
+    if penalty is not None:
+        values[penalty] = float(weight)
+    return {"store_executed": 1.0 if store_executed else 0.0, **values}
 
 
 def _where(flag, x, y):

@@ -3,7 +3,8 @@
 ``min 1/2 w'Qw + q'w  s.t.  G w <= h`` for small dense problems, under jit and vmap, in
 float32 and float64, differentiable with respect to Q, q, G and h.
 
-- ``method="ipm"`` (default): the project's interior-point method (:mod:`jaxplatoon.qp.ipm`);
+- ``method="dense"`` (default; ``"ipm"`` is the same, its earlier name): the project's
+  interior-point method for dense QPs (:mod:`jaxplatoon.qp.ipm`);
 - ``method="qpax"``: ``qpax.solve_qp_primal``, for comparison, with its implicit backend
   (``backend="i"``) by default. The explicit backend (``backend="e"``, qpax's own default)
   must be asked for: on CBF-QPs it returned a wrong u (off by up to 5.3 m/s^2) on about
@@ -22,7 +23,8 @@ import jax.numpy as jnp
 
 from jaxplatoon.qp.ipm import IPMInfo, default_max_iter, default_tol, ipm_solve, polish
 
-METHODS = ("ipm", "qpax")
+METHODS = ("dense", "qpax")
+ALIASES = {"ipm": "dense"}  # the dense solver's earlier name (the safety layer's "ipm" is qp.arrow)
 
 
 def _check(Q, q, G, h):
@@ -34,15 +36,15 @@ def _check(Q, q, G, h):
         )
 
 
-def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **options):
+def solve_qp(Q, q, G, h, *, method: str = "dense", return_info: bool = False, **options):
     """Solve ``min 1/2 w'Qw + q'w s.t. G w <= h`` and return the primal ``w`` (m,).
 
     Args:
       Q: (m, m) symmetric positive definite; q: (m,); G: (p, m); h: (p,).
-      method: "ipm" or "qpax".
-      return_info: also return the solver status (``IPMInfo`` for "ipm"); the status is
+      method: "dense" (or its earlier name "ipm") or "qpax".
+      return_info: also return the solver status (``IPMInfo`` for "dense"); the status is
         not differentiated, the primal stays differentiable.
-      **options: "ipm": ``max_iter`` (20), ``tol`` (1e-6 float32 /
+      **options: "dense": ``max_iter`` (20), ``tol`` (1e-6 float32 /
         1e-12 float64), ``unroll`` (1 iteration per loop trip; more
         unrolled iterations compile longer and were no faster), ``polish`` (True: finish
         with the exact active-set solution where it is valid, see
@@ -59,7 +61,8 @@ def solve_qp(Q, q, G, h, *, method: str = "ipm", return_info: bool = False, **op
     """
     Q, q, G, h = (jnp.asarray(a) for a in (Q, q, G, h))
     _check(Q, q, G, h)
-    if method == "ipm":
+    method = ALIASES.get(method, method)
+    if method == "dense":
         dtype = jnp.result_type(Q, q, G, h)
         Q, q, G, h = (a.astype(dtype) for a in (Q, q, G, h))
         max_iter = int(options.pop("max_iter", default_max_iter(dtype)))

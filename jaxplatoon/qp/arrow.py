@@ -198,11 +198,7 @@ def _kkt_bwd(res, cts):
     ``dL/dG = -(z a' + v [x; y]')``, ``dL/dQ = -(a [x; y]' + [x; y] a')/2``, read off at
     the entries the arrowhead form keeps."""
     qp, x, y, z, s = res
-    gx, gy = cts
-    tiny, eps = jnp.finfo(s.dtype).tiny, jnp.finfo(s.dtype).eps
-    w = jnp.minimum(z / jnp.maximum(s, tiny), 1.0 / eps**2)
-    ax, ay = _arrow_solve(_factor(qp, w), gx, gy)
-    v = w * _gx(qp, ax, ay)
+    (ax, ay), v = mehrotra.kkt_adjoint(structure(qp), z, s, cts)
     grads = ArrowQP(q0=-ax * x, d=-ay * y, a=-(z * ax + v * x), e=-(z * ay + v * y), h=v)
     zero = jax.tree.map(jnp.zeros_like, (x, y, z, s))
     return (grads, *zero)

@@ -283,28 +283,18 @@ def ipm_solve(Q, q, G, h, max_iter=30, tol=1e-7, unroll=1):
 
 def _fwd(Q, q, G, h, max_iter, tol, unroll):
     x, info = _solve(Q, q, G, h, max_iter, tol, unroll)
-    return (x, info), (Q, G, x, info.z, info.s)
+    return (x, info), (Q, q, G, h, x, info.z, info.s)
 
 
 def _bwd(max_iter, tol, unroll, res, cts):
     del max_iter, tol, unroll
-    Q, G, x, z, s = res
-    g = cts[0]
-    m, p = x.shape[-1], s.shape[-1]
-    Qe, Ge = rows(Q, m, m), rows(G, p, m)
-    tiny = jnp.finfo(s.dtype).tiny
-    w_max = 1.0 / jnp.finfo(s.dtype).eps ** 2
-    w = [jnp.minimum(z[i] / jnp.maximum(s[i], tiny), w_max) for i in range(p)]
-    L = _cholesky(normal_matrix(Qe, Ge, w))
-    a = cho_solve(L, [g[i] for i in range(m)])
-    Ga = matvec(Ge, a)
-    zb = [w[i] * Ga[i] for i in range(p)]  # z * b with b = (G a)/s
-    a, zb = jnp.stack(a), jnp.stack(zb)
+    Q, q, G, h, x, z, s = res
+    m = x.shape[-1]
+    a, zb = mehrotra.kkt_adjoint(_structure(Q, q, G, h), z, s, [cts[0][i] for i in range(m)])
+    a = jnp.stack(a)  # zb = z * b with b = (G a) / s
     dQ = -0.5 * (jnp.outer(a, x) + jnp.outer(x, a))
-    dq = -a
     dG = -(jnp.outer(z, a) + jnp.outer(zb, x))
-    dh = zb
-    return dQ, dq, dG, dh
+    return dQ, -a, dG, zb
 
 
 ipm_solve.defvjp(_fwd, _bwd)

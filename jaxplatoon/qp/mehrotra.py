@@ -174,3 +174,15 @@ def solve(st: Structure, max_iter: int, tol: float, unroll: int = 1, search=None
 
     state, _, found = jax.lax.while_loop(cond, body, (state, jnp.int32(0), found0))
     return state.best, state.k, found
+
+
+def kkt_adjoint(st: Structure, z, s, g):
+    """The adjoint of the KKT conditions at a solution, for a cotangent ``g`` of x (paper
+    eq. "derivative of KKT"): ``(a, v)`` with ``(Q + G' diag(w) G) a = g``, ``w = z / s``
+    (capped at 1 / eps^2 where s vanishes) and ``v = w * G a``. A solver's VJP reads its
+    parameters' cotangents off them: ``dL/dh = v``, ``dL/dG = -(z a' + v x')``,
+    ``dL/dQ = -(a x' + x a')/2``, ``dL/dq = -a``."""
+    tiny, eps = jnp.finfo(s.dtype).tiny, jnp.finfo(s.dtype).eps
+    w = jnp.minimum(z / jnp.maximum(s, tiny), 1.0 / eps**2)
+    a = st.solve(st.factor(w), g)
+    return a, w * st.gx(a)

@@ -26,6 +26,8 @@ Example:
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 
 from jaxplatoon.config import PlatoonConfig
@@ -34,7 +36,25 @@ from jaxplatoon.si.base import Estimator, features, positions, transitions
 from jaxplatoon.si.learned import LearnedSIConfig
 from jaxplatoon.si.rls import RLSConfig
 
-ESTIMATORS = ("oracle", "nominal", "rls", "learned")
+
+class Options(NamedTuple):
+    """What the kinds of :data:`MAKERS` are configured with."""
+
+    learned_cfg: LearnedSIConfig
+    rls_cfg: RLSConfig
+    nominal_alphas: tuple
+
+
+# per kind: ``maker(n, cav, s_star, v_star, options, per_platoon) -> Estimator``
+MAKERS = {
+    "oracle": lambda n, cav, s, v, o, per: oracle.make(n, cav, per),
+    "nominal": lambda n, cav, s, v, o, per: nominal.make(
+        n, cav, s, v, tuple(o.nominal_alphas), per
+    ),
+    "rls": lambda n, cav, s, v, o, per: rls.make(n, cav, s, v, o.rls_cfg, per),
+    "learned": lambda n, cav, s, v, o, per: learned.make(n, cav, s, v, o.learned_cfg, per),
+}
+ESTIMATORS = tuple(MAKERS)
 
 
 def make(
@@ -49,20 +69,15 @@ def make(
     """The estimator ``kind`` for ``platoon`` (its n, cav, s* and v* are bound in).
 
     Args:
-      kind: one of :data:`ESTIMATORS`.
+      kind: one of :data:`ESTIMATORS` (the keys of :data:`MAKERS`).
       per_platoon: one model per platoon (heterogeneous drivers) instead of shared ones.
       learned_cfg, rls_cfg, nominal_alphas: the configuration of that kind.
     """
-    n, cav, s_star, v_star = platoon.n, platoon.cav, platoon.s_star, platoon.v_star
-    if kind == "oracle":
-        return oracle.make(n, cav, per_platoon)
-    if kind == "nominal":
-        return nominal.make(n, cav, s_star, v_star, tuple(nominal_alphas), per_platoon)
-    if kind == "rls":
-        return rls.make(n, cav, s_star, v_star, rls_cfg, per_platoon)
-    if kind == "learned":
-        return learned.make(n, cav, s_star, v_star, learned_cfg, per_platoon)
-    raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
+    if kind not in MAKERS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
+    options = Options(learned_cfg, rls_cfg, nominal_alphas)
+    pc = platoon
+    return MAKERS[kind](pc.n, pc.cav, pc.s_star, pc.v_star, options, per_platoon)
 
 
 def memory_bytes(state) -> int:

@@ -46,42 +46,48 @@ def single(tmp_path_factory):
     )  # fmt: skip
 
 
-def test_seed_i_is_train_seed_i_bit_for_bit(tmp_path, single):
-    runner, metrics = reproduce._train_one(CFG, 2, tmp_path / "run", lambda m: None)
-    one, rows = single
-    for a, b in zip(_leaves(_member(runner, 1)), _leaves(one), strict=True):
-        np.testing.assert_array_equal(a, b)
-    for key in ("mean_return", "policy_loss", "min_h_cav", "correction_mean"):
-        np.testing.assert_array_equal(metrics[key][1], [r[key] for r in rows])
-    assert metrics["mean_return"].shape == (2, CFG.num_updates)
-
-
-def test_killed_reproduction_resumes_from_its_last_checkpoint(tmp_path, single):
+def test_a_killed_reproduction_resumes_and_seed_i_is_train_seed_i_bit_for_bit(tmp_path, single):
+    """Killed after 2 of 3 updates, resumed from its checkpoint: seed 1 of the
+    reproduction ends bitwise where ``train --seed 1`` does; run again, it is reused."""
     run_dir, events = tmp_path / "run", []
     assert reproduce._train_one(CFG, 2, run_dir, events.append, stop_after_updates=2) is None
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir())[-1].endswith("2")
     runner, metrics = reproduce._train_one(CFG, 2, run_dir, events.append)
     assert any("resumed" in e and "update 2/3" in e for e in events), events
     assert not any("superseded" in e for e in events)
-    # the resumed run ends where an uninterrupted one does
-    for a, b in zip(_leaves(_member(runner, 1)), _leaves(single[0]), strict=True):
+    one, rows = single
+    for a, b in zip(_leaves(_member(runner, 1)), _leaves(one), strict=True):
         np.testing.assert_array_equal(a, b)
+    for key in ("mean_return", "policy_loss", "min_h_cav", "correction_mean"):
+        np.testing.assert_array_equal(metrics[key][1], [r[key] for r in rows])
+    assert metrics["mean_return"].shape == (2, CFG.num_updates)
     # a complete run is reused, not retrained
     events.clear()
     again, _ = reproduce._train_one(CFG, 2, run_dir, events.append)
+    assert any("reusing the complete run" in e for e in events), events
     assert not any("update" in e and "steps/s" in e for e in events), events
     for a, b in zip(_leaves(again), _leaves(runner), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
 def test_a_directory_of_another_configuration_is_set_aside(tmp_path):
+    from jaxplatoon.ppo.sweep import Sweep
+
     run_dir, events = tmp_path / "run", []
-    small = CFG.replace(total_timesteps=CFG.batch_size)
-    reproduce._train_one(small, 2, run_dir, events.append)
-    reproduce._train_one(small.replace(lr=1e-4), 2, run_dir, events.append)
+    run_dir.mkdir()
+    other = Sweep(CFG.replace(lr=1e-4), seeds=(0, 1), batching="map")
+    (run_dir / "sweep.json").write_text(json.dumps(other.to_dict()))
+    mine = Sweep(CFG, seeds=(0, 1), batching="map")
+    reproduce._set_aside_stale(run_dir, mine, events.append)
     aside = [p for p in tmp_path.iterdir() if ".superseded-" in p.name]
-    assert len(aside) == 1 and (aside[0] / "sweep.json").exists()
+    assert not run_dir.exists() and len(aside) == 1 and (aside[0] / "sweep.json").exists()
     assert any("a different configuration" in e for e in events)
+    run_dir.mkdir()  # its own sweep stays where it is
+    (run_dir / "sweep.json").write_text(json.dumps(mine.to_dict()))
+    reproduce._set_aside_stale(run_dir, mine, events.append)
+    assert (
+        run_dir.exists() and len([p for p in tmp_path.iterdir() if ".superseded-" in p.name]) == 1
+    )
 
 
 def test_the_report_refuses_incomplete_inputs_and_writes_nothing(tmp_path):
