@@ -1,6 +1,7 @@
-"""The reproduction (``jaxplatoon.paper``): its training stage (seed i is ``train --seed i``
-bit for bit; a reproduction killed in training resumes from its last checkpoint), every
-stage at the smoke budget, and the report's refusal of incomplete inputs."""
+"""The reproduction (``jaxplatoon.paper``): every stage at the smoke budget (a reproduction
+killed in training resumes from its last checkpoint; seed i is ``train --seed i`` bit for
+bit; complete runs are reused, untrusted ones set aside), and the report's refusal of
+incomplete inputs."""
 
 import json
 
@@ -37,39 +38,6 @@ def _member(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 
 
-@pytest.fixture(scope="module")
-def single(tmp_path_factory):
-    """``train --seed 1`` of CFG: its runner and metric rows."""
-    return train_run(
-        CFG, tmp_path_factory.mktemp("train"), seed=1, report=lambda m: None,
-
-    )  # fmt: skip
-
-
-def test_a_killed_reproduction_resumes_and_seed_i_is_train_seed_i_bit_for_bit(tmp_path, single):
-    """Killed after 2 of 3 updates, resumed from its checkpoint: seed 1 of the
-    reproduction ends bitwise where ``train --seed 1`` does; run again, it is reused."""
-    run_dir, events = tmp_path / "run", []
-    assert reproduce._train_one(CFG, 2, run_dir, events.append, stop_after_updates=2) is None
-    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir())[-1].endswith("2")
-    runner, metrics = reproduce._train_one(CFG, 2, run_dir, events.append)
-    assert any("resumed" in e and "update 2/3" in e for e in events), events
-    assert not any("superseded" in e for e in events)
-    one, rows = single
-    for a, b in zip(_leaves(_member(runner, 1)), _leaves(one), strict=True):
-        np.testing.assert_array_equal(a, b)
-    for key in ("mean_return", "policy_loss", "min_h_cav", "correction_mean"):
-        np.testing.assert_array_equal(metrics[key][1], [r[key] for r in rows])
-    assert metrics["mean_return"].shape == (2, CFG.num_updates)
-    # a complete run is reused, not retrained
-    events.clear()
-    again, _ = reproduce._train_one(CFG, 2, run_dir, events.append)
-    assert any("reusing the complete run" in e for e in events), events
-    assert not any("update" in e and "steps/s" in e for e in events), events
-    for a, b in zip(_leaves(again), _leaves(runner), strict=True):
-        np.testing.assert_array_equal(a, b)
-
-
 def test_a_directory_of_another_configuration_is_set_aside(tmp_path):
     from jaxplatoon.ppo.sweep import Sweep
 
@@ -100,10 +68,16 @@ def test_the_report_refuses_incomplete_inputs_and_writes_nothing(tmp_path):
 
 
 def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_path):
-    """``make reproduce ARGS=--smoke``: every stage at a tiny budget; a second run reuses
-    the trained controllers instead of training them again."""
-    log = []
-    metrics = reproduce.reproduce(tmp_path, reproduce.SMOKE, report=log.append)
+    """``make reproduce ARGS=--smoke``: every stage at a tiny budget. A reproduction killed
+    in training resumes from its last checkpoint, its seed 1 is ``train --seed 1`` bit for
+    bit, and a second run reuses the trained controllers instead of training them again."""
+    log, rc = [], reproduce.SMOKE
+    si_cfg = rc.train.replace(controller="safe_rl_si")
+    si_dir = tmp_path / "runs" / "safe_rl_si"
+    # killed after its first chunk of updates (as an interruption would)
+    assert reproduce._train_one(si_cfg, rc.seeds, si_dir, log.append, stop_after_updates=3) is None
+    metrics = reproduce.reproduce(tmp_path, rc, report=log.append)
+    assert any("resumed" in line and "update 3/6" in line for line in log), log
     figures = {
         "training_reward.png",
         "si_vs_rls.png",
@@ -136,13 +110,18 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
     assert any("update 6/6" in line for line in log)
     # a second run reuses each complete training run: restored, not retrained
     log.clear()
-    rc = reproduce.SMOKE
     for name in reproduce.TRAINED:
         cfg = rc.train.replace(controller=name)
         runner, m = reproduce._train_one(cfg, rc.seeds, tmp_path / "runs" / name, log.append)
         ret = np.where(m["episodes"] > 0, m["mean_return"], np.nan)
         np.testing.assert_array_equal(ret, metrics["curves"][name]["mean_return"])
         assert jax.tree.leaves(runner.agent)[0].shape[0] == rc.seeds
+        if name == "safe_rl_si":  # seed 1, resumed above, against train --seed 1
+            alone, rows = train_run(cfg, tmp_path / "alone", seed=1, report=lambda s: None)
+            for a, b in zip(_leaves(_member(runner, 1)), _leaves(alone), strict=True):
+                np.testing.assert_array_equal(a, b)
+            for key in ("mean_return", "policy_loss", "min_h_cav", "correction_mean"):
+                np.testing.assert_array_equal(m[key][1], [r[key] for r in rows])
     assert sum("reusing the complete run" in line for line in log) == 3
     assert not any("update" in line and "steps/s" in line for line in log)
     # a run that cannot be trusted (damaged spec) is set aside, kept, and trained again
