@@ -84,7 +84,7 @@ def pieces(cfg, runner, data) -> list:
 
     def epochs(c):
         return lambda r, d: T.sgd_epochs(
-            c, T.hyper(c.config), r.agent, r.opt_state, d, r.env_params, jax.random.key(2)
+            c, c.hyper, r.agent, r.opt_state, d, r.env_params, jax.random.key(2)
         )
 
     n_mb = cfg.update_epochs * cfg.num_minibatches

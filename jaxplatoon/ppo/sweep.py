@@ -388,17 +388,7 @@ def sweep_run(
     atomic_write_text(run_dir / "summary.md", md)
     report(md)
     _write_best(sweep, runner, rows, summary[0], run_dir, finish, report)
-    atomic_write_text(
-        status,
-        json.dumps(
-            {
-                "complete": True,
-                "updates": len(rows),
-                "members": len(members),
-                "best": summary[0]["member"],
-                "wall_s": seconds,
-            },
-            indent=2,
-        ),
+    write_status(
+        run_dir, sweep.base, len(rows), seconds, members=len(members), best=summary[0]["member"]
     )
     return runner, rows, summary
