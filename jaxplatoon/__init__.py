@@ -34,6 +34,7 @@ from jaxplatoon.env import (
     transition,
     true_accelerations,
 )
+from jaxplatoon.process import use_host_devices
 from jaxplatoon.qp import solve_qp
 from jaxplatoon.rollout import Trajectory, metrics, rollout, simulate
 from jaxplatoon.safety import SafetyInfo, safe_policy, safety_filter

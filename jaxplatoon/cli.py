@@ -108,12 +108,6 @@ def _add_config_options(parser) -> None:
         choices=tuple(REWARD_PRESETS),
         help="reward shaping: paper (spec section 3) or authors (their platoon_env.py)",
     )
-    parser.add_argument(
-        "--shard",
-        action="store_true",
-        help="split the platoons (train) or the members (sweep) over all JAX devices "
-        "(on a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N makes N devices)",
-    )
 
 
 def _config(args) -> TrainConfig:
@@ -159,7 +153,9 @@ def _say(message) -> None:
 
 
 def _mesh(args, make):
-    if not args.shard:
+    import jax
+
+    if not args.shard or jax.device_count() == 1:
         return None
     mesh = make()
     print(f"split over {mesh.devices.size} devices", flush=True)
@@ -191,6 +187,10 @@ def _train_args(t) -> None:
     _add_config_options(t)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--run-dir", help="default: runs/<controller>_<preset>_seed<seed>")
+    t.add_argument(
+        "--shard", action="store_true", help="split the platoons over every JAX device (off "
+        "by default: one run's large operations already use every core)",
+    )  # fmt: skip
 
 
 def _train(args) -> int:
@@ -228,6 +228,11 @@ def _sweep_args(w) -> None:
     w.add_argument("--seeds", type=int, default=1, help="seeds per grid point (default 1)")
     w.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
     w.add_argument("--run-dir", help="default: runs/sweep_<controller>_<preset>")
+    w.add_argument(
+        "--shard", action=argparse.BooleanOptionalAction, default=True, help="split the "
+        "members over every JAX device, padded with copies where uneven (default; "
+        "--no-shard runs them on one)",
+    )  # fmt: skip
 
 
 def _parse_grid(items) -> tuple:
@@ -421,6 +426,11 @@ COMMANDS = {
 
 def _process_args(p) -> None:
     p.add_argument(
+        "--host-devices", type=int, metavar="N", help="CPU devices JAX makes (default: one "
+        "per core, unless JAX_NUM_CPU_DEVICES or XLA_FLAGS set a count; 1 opts out). Runs "
+        "of several members split them over the devices",
+    )  # fmt: skip
+    p.add_argument(
         "--watchdog", type=float, metavar="SECONDS", help="dump every thread's Python stack "
         "to stderr each SECONDS, to see where a run that seems stuck is waiting",
     )  # fmt: skip
@@ -455,6 +465,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.host_devices is not None and args.host_devices < 1:
+        return _error(f"--host-devices must be >= 1, got {args.host_devices}")
+    try:
+        process.use_host_devices(args.host_devices)  # before JAX starts
+    except RuntimeError as err:  # JAX already runs in this process (main called in-process)
+        if args.host_devices is not None:
+            return _error(str(err))
     if not args.no_compile_cache:
         process.use_compile_cache()
     if args.watchdog is not None and not args.watchdog > 0:

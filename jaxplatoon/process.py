@@ -1,5 +1,17 @@
-"""Process infrastructure of the command line: the watchdog, the persistent compilation
-cache and ``jax.distributed``.
+"""Process infrastructure of the command line: host devices, the watchdog, the persistent
+compilation cache and ``jax.distributed``.
+
+**Host devices.** On a CPU, JAX makes one device that runs one program at a time; a
+program's small operations (the SI step's matrix products) then keep one core busy. The CLI
+calls :func:`use_host_devices` first, which gives JAX one CPU device per core, and the runs
+of several members (sweeps, the reproduction's seeds, the ablation) split their members over
+those devices. A library user makes the same call right after ``import jaxplatoon``::
+
+    import jaxplatoon
+    jaxplatoon.use_host_devices()  # before any JAX computation
+
+A device count the user set (``JAX_NUM_CPU_DEVICES``, ``XLA_FLAGS`` with
+``--xla_force_host_platform_device_count``) is left as it is.
 
 Compiled programs are kept in JAX's persistent compilation cache, so a second run of the
 same graphs (a resumed run, another seed or run directory, the evaluation at the end, a
@@ -14,6 +26,60 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+
+
+def cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _count_set_by_user() -> bool:
+    import jax
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    return (
+        "xla_force_host_platform_device_count" in flags
+        or bool(os.environ.get("JAX_NUM_CPU_DEVICES"))
+        or jax.config.jax_num_cpu_devices != -1
+    )
+
+
+def use_host_devices(n: int | None = None) -> int | None:
+    """Give JAX ``n`` CPU devices (default: one per core, :func:`cores`); returns the count
+    set, or None where ``n`` is None and the user set one in the environment (kept).
+
+    Must run before JAX computes anything (it sets ``jax_num_cpu_devices``, and starts no
+    backend, so ``jax.distributed.initialize`` may follow); importing :mod:`jaxplatoon`
+    computes nothing. Raises ``ValueError`` for ``n < 1`` and ``RuntimeError`` when JAX
+    already runs with another count.
+    """
+    import jax
+    from jax._src import xla_bridge
+
+    if n is not None and n < 1:
+        raise ValueError(f"host devices must be >= 1, got {n}")
+    if n is None and _count_set_by_user():
+        return None
+    want = cores() if n is None else n
+    if xla_bridge.backends_are_initialized():
+        have = _cpu_device_count()
+        if have != want:
+            raise RuntimeError(
+                f"JAX already runs with {have} CPU device(s); call use_host_devices({want}) "
+                "before any JAX computation (right after import)"
+            )
+        return have
+    jax.config.update("jax_num_cpu_devices", want)
+    return want
+
+
+def _cpu_device_count() -> int:
+    import jax
+
+    return len(jax.devices("cpu"))
 
 
 class Watchdog:

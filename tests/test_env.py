@@ -414,11 +414,7 @@ def test_the_case_studies_are_defined_once_and_titled_from_their_fields():
     """The evaluation's scenario titles (the keys of eval.json) are computed from the one
     definition of the case studies, and read as the paper's S1 and S2 cases."""
     from jaxplatoon import evaluation, scenarios
-    from jaxplatoon.paper import ablation
-    from jaxplatoon.paper import pipeline as reproduce
 
-    keys = list(scenarios.case_studies())
-    assert list(reproduce.CASES) == list(ablation.CASES) == keys
     assert list(evaluation.scenario_suite()) == [
         "S1 brake ahead (HDV 1, -4 m/s^2, 2.5 s + 2.5 s)",
         "S1 brake ahead (head, -4 m/s^2, 2.5 s + 2.5 s)",

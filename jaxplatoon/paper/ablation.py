@@ -93,7 +93,6 @@ SMOKE_VARIANTS = (
 
 ABLATION_MAGNITUDES = tuple(np.round(np.arange(13) * 0.5, 1))  # 0 to 6 m/s^2
 ABLATION_DURATIONS = tuple(np.round(np.arange(17) * 0.5, 1))  # 0 to 8 s
-CASES = case_studies()  # an application module: arrays at import are fine here
 REGIONS = analysis.REGIONS
 
 # The rule the default is chosen by (issue "Safe RL that drives well"): S2 safe in both
@@ -188,7 +187,8 @@ def evaluate(runner, config: TrainConfig, budget: Budget = Budget()):
     train_platoons = budget.train_platoons
     pc = config.platoon
     base = env.make_params(pc)
-    cases = env.scenario_batch(base, CASES.values())
+    studies = case_studies()
+    cases = env.scenario_batch(base, studies.values())
 
     def one(agent, si_state):
         pol = trained_policy(PolicyParts(agent, si_state), config)
@@ -235,7 +235,9 @@ def _summaries(res: dict, rows, durations) -> dict:
         "min_h_cav": res["min_h_cav"].tolist(),
         "active": {n: res["active"][:, i].tolist() for i, n in enumerate(rows)},
         "gains": {k: np.asarray(v).tolist() for k, v in res["gains"].items()},
-        "collides": {c: (res["collision_step"][:, i] >= 0).tolist() for i, c in enumerate(CASES)},
+        "collides": {
+            c: (res["collision_step"][:, i] >= 0).tolist() for i, c in enumerate(case_studies())
+        },
         "regions": regions,
     }
 

@@ -40,7 +40,6 @@ from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
 from jaxplatoon.scenarios import case_studies
 
-CASES = case_studies()  # an application module: arrays at import are fine here
 REGIONS = analysis.REGIONS
 POPULATIONS = {
     "identical OVM": PlatoonConfig(),
@@ -172,9 +171,11 @@ def _per_seed(fn, runner, config: TrainConfig | None):
 
 
 def _case_studies(policies, rc: ReproduceConfig) -> dict:
-    """Every controller in every case of :data:`CASES`: one vmapped call per controller."""
+    """Every controller in every case of :func:`jaxplatoon.scenarios.case_studies`: one
+    vmapped call per controller."""
     base = env.make_params()
-    ps = env.scenario_batch(base, CASES.values())
+    studies = case_studies()
+    ps = env.scenario_batch(base, studies.values())
     out = {}
     for name, (runner, cfg) in policies.items():
 
@@ -184,7 +185,7 @@ def _case_studies(policies, rc: ReproduceConfig) -> dict:
             )(ps)
 
         res = jax.tree.map(np.asarray, _per_seed(cases, runner, cfg))  # (seeds, case, ...)
-        out[name] = {c: jax.tree.map(lambda x, i=i: x[:, i], res) for i, c in enumerate(CASES)}
+        out[name] = {c: jax.tree.map(lambda x, i=i: x[:, i], res) for i, c in enumerate(studies)}
     return out
 
 
@@ -343,10 +344,9 @@ def _region_metrics(regions: dict, durations) -> dict:
 
 
 def _member_mesh(members: int):
-    """A member mesh over every device when there are several and ``members`` splits
-    evenly over them, else None (one device)."""
-    n = jax.device_count()
-    if n < 2 or members % n:
+    """A member mesh over every device when there are several (members that do not split
+    evenly are padded: :func:`jaxplatoon.ppo.loop.member_job`), else None."""
+    if jax.device_count() < 2 or members < 2:
         return None
     from jaxplatoon.ppo.sharding import member_mesh
 

@@ -62,25 +62,42 @@ class Job(NamedTuple):
     chunk: Callable | None = None  # default: make_chunk(update), jitted
 
 
-def member_job(
-    config, init, update, keys, h, axes, *, batching, what, write_spec, shardings, mesh=None
-):
+def member_job(config, init, update, keys, h, axes, *, batching, what, write_spec, mesh=None):
     """A job over stacked members: ``init(key, h)`` and ``update(runner)`` are the
     trainer's (:func:`~jaxplatoon.ppo.train.make_trainer`), ``keys`` the members' PRNG keys
     and ``h`` their :class:`~jaxplatoon.ppo.train.Hyper`, a field with ``axes`` 0 one value
     per member (kept in each member's runner), with None one for all. ``batching`` is one
-    of :data:`BATCHINGS`; a mapped job on a ``mesh`` maps each device's own members there."""
+    of :data:`BATCHINGS`.
+
+    On a ``mesh`` the members are split over its devices (a mapped job maps each device's
+    own). Where they do not split evenly, each chunk pads them with copies of the first
+    members and drops the copies' results; the runner between chunks (and on disk) then
+    holds the real members only, replicated on the devices."""
     if batching not in BATCHINGS:
         raise ValueError(f"batching must be one of {BATCHINGS}, got {batching!r}")
-    members = len(keys)
+    members, size = len(keys), config.updates_per_chunk
     if batching == "vmap":
         init_all = lambda: jax.vmap(init, in_axes=(0, axes))(keys, h)  # noqa: E731
-        return Job(config, init_all, jax.vmap(update), what, write_spec, members, shardings)
-    per = {f: getattr(h, f) for f in h._fields if getattr(axes, f) == 0}
-    one_chunk = make_chunk(update, config.updates_per_chunk)
+        update_all = jax.vmap(update)
+        chunk = make_chunk(update_all, size)
+    else:
+        per = {f: getattr(h, f) for f in h._fields if getattr(axes, f) == 0}
+        init_all = lambda: jax.lax.map(lambda a: init(a[0], h._replace(**a[1])), (keys, per))  # noqa: E731
+        update_all = lambda r: jax.lax.map(update, r)  # noqa: E731
+        chunk = _mapped_chunk(make_chunk(update, size), mesh)
+    shardings = None
+    if mesh is not None:
+        chunk, shardings = _split_members(chunk, members, mesh)
+    return Job(config, init_all, update_all, what, write_spec, members, shardings, chunk)
+
+
+def _mapped_chunk(one, mesh):
+    """``one`` (a chunk of one member) mapped over the members, each device mapping its
+    own where there is a ``mesh``; the metrics' leaves ``(size, members, ...)`` as a
+    vmapped chunk gives them."""
 
     def chunk(runner, n):
-        return jax.lax.map(lambda r: one_chunk(r, n), runner)
+        return jax.lax.map(lambda r: one(r, n), runner)
 
     if mesh is not None:
         from jax.sharding import PartitionSpec
@@ -91,23 +108,37 @@ def member_job(
             check_vma=False,  # the solvers' while loops carry unvarying counters
         )  # fmt: skip
 
-    return Job(
-        config,
-        lambda: jax.lax.map(lambda a: init(a[0], h._replace(**a[1])), (keys, per)),
-        lambda r: jax.lax.map(update, r),
-        what,
-        write_spec,
-        members,
-        shardings,
-        lambda runner, n: _updates_first(chunk(runner, n)),
-    )
+    def updates_first(runner, n):
+        runner, m = chunk(runner, n)
+        return runner, jax.tree.map(lambda x: jax.numpy.swapaxes(x, 0, 1), m)
+
+    return updates_first
 
 
-def _updates_first(out):
-    """A mapped chunk's ``(runner, metrics)`` with the metrics' leaves ``(size, members,
-    ...)``, as a vmapped chunk gives them."""
-    runner, m = out
-    return runner, jax.tree.map(lambda x: jax.numpy.swapaxes(x, 0, 1), m)
+def padding(members: int, mesh) -> int:
+    """The copies that make ``members`` split evenly over ``mesh``'s devices."""
+    return -members % mesh.devices.size
+
+
+def _split_members(chunk, members: int, mesh):
+    """``(chunk, shardings(abstract, mesh))`` with the members' axis on the devices, padded
+    there by :func:`padding` copies of the first members where uneven."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    split = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+    whole = NamedSharding(mesh, PartitionSpec())
+    extra = padding(members, mesh)
+    if not extra:
+        return chunk, lambda abstract, mesh: split
+
+    def padded(runner, n):
+        grow = jax.tree.map(lambda x: jax.numpy.concatenate([x, x[:extra]]), runner)
+        runner, m = chunk(jax.lax.with_sharding_constraint(grow, split), n)
+        runner = jax.tree.map(lambda x: x[:members], runner)
+        m = jax.tree.map(lambda x: x[:, :members], m)
+        return jax.lax.with_sharding_constraint((runner, m), whole)
+
+    return padded, lambda abstract, mesh: whole
 
 
 def read_rows(path: Path, upto: int) -> list[dict]:

@@ -15,8 +15,9 @@ Example, 2 CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``):
     runner = shard_runner(jax.jit(init)(key), config, platoon_mesh())
     runner, metrics = jax.jit(make_chunk(update, 8))(runner, 8)
 
-A sweep (:mod:`jaxplatoon.ppo.sweep`) splits its members instead: :func:`member_mesh`
-and :func:`shard_members` put the leading member axis of every runner leaf on the devices.
+A sweep (:mod:`jaxplatoon.ppo.sweep`) splits its members instead, over a
+:func:`member_mesh`: the leading member axis of every runner leaf goes on the devices
+(:func:`jaxplatoon.ppo.loop.member_job`, which pads an uneven split).
 
 Several processes: after ``jax.distributed.initialize`` (``python -m jaxplatoon
 --coordinator ...``) the mesh spans every process's devices. Each process computes the same
@@ -132,20 +133,3 @@ def member_mesh(devices=None) -> Mesh:
     """A one-axis mesh named ``"members"`` over ``devices`` (default: all devices)."""
     devices = jax.devices() if devices is None else list(devices)
     return Mesh(np.array(devices), (MEMBERS,))
-
-
-def member_sharding(tree, mesh: Mesh) -> NamedSharding:
-    """The sharding of ``tree`` (arrays or ``jax.ShapeDtypeStruct``, every leaf with a
-    leading member axis): that axis split over the mesh. Refuses a member count that does
-    not split evenly over the devices, so a caller can check before compiling."""
-    n_dev, (axis,) = mesh.devices.size, mesh.axis_names
-    sizes = sorted({x.shape[0] for x in jax.tree.leaves(tree)})
-    if len(sizes) != 1 or sizes[0] % n_dev:
-        counts = ", ".join(map(str, sizes))
-        raise ValueError(f"{counts} sweep members do not split evenly over {n_dev} devices")
-    return NamedSharding(mesh, PartitionSpec(axis))
-
-
-def shard_members(tree, mesh: Mesh):
-    """``tree`` (every leaf with a leading member axis) split on that axis over the mesh."""
-    return place(tree, member_sharding(tree, mesh))

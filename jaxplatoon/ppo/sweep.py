@@ -43,9 +43,8 @@ from jaxplatoon.config import config_from_dict, config_to_dict
 from jaxplatoon.io import atomic_write_text, markdown_table
 from jaxplatoon.ppo.checkpoint import Checkpoints, write_config
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.loop import BATCHINGS, member_job, run_loop
+from jaxplatoon.ppo.loop import BATCHINGS, member_job, padding, run_loop
 from jaxplatoon.ppo.run import write_status
-from jaxplatoon.ppo.sharding import member_sharding
 from jaxplatoon.ppo.train import Hyper, hyper, make_trainer
 
 # the TrainConfig values a sweep may vary (each becomes Hyper data, see member_hyper);
@@ -218,7 +217,6 @@ def sweep_job(sweep: Sweep, write_spec=lambda d: None, mesh=None):
         batching=sweep.batching,
         what=f"a sweep of {len(members)} members on {sweep.base.num_envs} platoons each",
         write_spec=write_spec,
-        shardings=lambda abstract, mesh: member_sharding(abstract, mesh),
         mesh=mesh,
     )  # fmt: skip
 
@@ -348,7 +346,8 @@ def sweep_run(
       stop_after_updates: end early, leaving a resumable directory.
       finish: as :func:`~jaxplatoon.ppo.run.train_run`'s, for the best member's ``best/``.
       mesh: a :func:`jaxplatoon.ppo.sharding.member_mesh` to split the members over its
-        devices; the number of members must split evenly.
+        devices (padded with copies where they do not split evenly:
+        :func:`jaxplatoon.ppo.loop.member_job`).
     """
     if jax.process_count() > 1:
         raise ValueError(
@@ -373,6 +372,12 @@ def sweep_run(
         atomic_write_text(d / "members.json", json.dumps(members, indent=2))
 
     job = sweep_job(sweep, write_spec, mesh)
+    if mesh is not None and padding(len(members), mesh):
+        report(
+            f"{len(members)} members on {mesh.devices.size} devices: each chunk pads them to "
+            f"{len(members) + padding(len(members), mesh)} with copies and drops the copies' "
+            "results"
+        )
     runner, rows, seconds = run_loop(
         job, run_dir, progress=progress, report=report,
         stop_after_updates=stop_after_updates, mesh=mesh,

@@ -1,6 +1,7 @@
 """The coupling ablation's criteria and its choice of a default."""
 
 from jaxplatoon.paper import ablation
+from jaxplatoon.scenarios import case_studies
 
 
 def test_ablation_criteria_and_choice():
@@ -8,7 +9,7 @@ def test_ablation_criteria_and_choice():
 
     def row(controller, collides_s2, ret, corr, s1=100.0, s2=1.0):
         n = 5
-        col = {c: [False] * n for c in ablation.CASES}
+        col = {c: [False] * n for c in case_studies()}
         col["S2_hdv3_surges"] = [i < collides_s2 for i in range(n)]
         return {
             "variant": {"controller": controller},

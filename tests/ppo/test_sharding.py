@@ -2,7 +2,8 @@
 (``--xla_force_host_platform_device_count=2``, in a subprocess since the device count is
 fixed when JAX starts) two training updates give the single-device result to float
 tolerance, and the per-platoon state stays split over both devices; a sweep's members
-split over the devices give the single-device rows."""
+split over the devices give the single-device rows, and members that do not split evenly
+are padded, mapped members bitwise equal to their seeds trained alone."""
 
 import os
 import subprocess
@@ -60,13 +61,21 @@ SCRIPT = textwrap.dedent(
             np.testing.assert_allclose(a[k], np.asarray(b[k])[..., 0] if k != "update" else b[k],
                                        rtol=1e-4, atol=1e-5, err_msg=k)
     assert len(r2.agent["log_std"].sharding.device_set) == 2
-    try:
-        sweep_run(Sweep(cfg, (("lr", (1e-4, 2e-4, 3e-4)),)), tempfile.mkdtemp(),
-                  mesh=member_mesh(), **quiet)
-    except ValueError as e:
-        assert "3 sweep members do not split evenly over 2 devices" in str(e), e
-    else:
-        raise AssertionError("3 members on 2 devices were accepted")
+    # 3 mapped seeds of the paper's platoon on 2 devices: padded to 4, the copy dropped;
+    # each member is its own train --seed bit for bit (seed 1 here), and the runner holds
+    # the 3 members. (With heterogeneous drivers the split program rounds the PPO losses
+    # differently in the last bits.)
+    hom = cfg.replace(platoon=jp.PlatoonConfig(), estimator="learned")
+    r1, rows = train_run(hom, tempfile.mkdtemp(), seed=1, **quiet)
+    r3, rows3, _ = sweep_run(Sweep(hom, seeds=(0, 1, 2), batching="map"), tempfile.mkdtemp(),
+                             mesh=member_mesh(), **quiet)
+    assert all(len(r["mean_return"]) == 3 for r in rows3)
+    for a, b in zip(rows, rows3, strict=True):
+        assert all(a[k] == (b[k][1] if k != "update" else b[k]) for k in a), (a, b)
+    bits = lambda t: [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
+        x.dtype, jax.dtypes.prng_key) else x) for x in jax.tree.leaves(t)]
+    for a, b in zip(bits(r1), bits(jax.tree.map(lambda x: x[1], r3)), strict=True):
+        np.testing.assert_array_equal(a, b)
     # the safety layer's IPM on a batch split over the devices, above one block
     # (arrow.BLOCK_LANES): each device solves its own lanes of every block, no all-gather
     from jax.sharding import NamedSharding, PartitionSpec
