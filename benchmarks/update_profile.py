@@ -6,7 +6,9 @@ rollout (both QP passes, the environment, the SI Adam step
 every environment step), the rollout without the SI step, the SI step alone (one Adam step
 per rollout step on batch 256 for each identified vehicle), the minibatch epochs (the QP forward and
 backward through the loss) and the whole update; the QP pieces again with the exact
-closed form instead of the IPM, so the IPM's share is their difference. Each row: compile
+closed form instead of the IPM, so the IPM's share is their difference. With several host
+devices (it asks for one per core), the SI step and the whole update again with the SI
+models split over them, as ``train`` runs them (bitwise the same result). Each row: compile
 seconds and the best of three runs.
 
 Run: ``python benchmarks/update_profile.py [--qp ipm] [--preset paper|fast]``; the paper
@@ -19,13 +21,19 @@ import argparse
 import time
 from functools import partial
 
-import jax
-import jax.numpy as jnp
-from _common import machine, save
+import jaxplatoon
 
-from jaxplatoon import safety, si
-from jaxplatoon.ppo import PRESETS
-from jaxplatoon.ppo import train as T
+jaxplatoon.use_host_devices()  # one per core, before JAX computes anything
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from _common import machine, save  # noqa: E402
+from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
+
+from jaxplatoon import safety, si  # noqa: E402
+from jaxplatoon.ppo import PRESETS  # noqa: E402
+from jaxplatoon.ppo import train as T  # noqa: E402
+from jaxplatoon.ppo.sharding import model_mesh, model_sharding, place  # noqa: E402
 
 
 def timed(fn, *args):
@@ -60,26 +68,27 @@ def flat_data(traj):
     return flat, zeros, zeros
 
 
-def pieces(cfg, runner, data) -> list:
+def si_steps(c, r):
+    """``num_steps`` SI steps of every identified vehicle on one batch of transitions."""
+    st = r.env_state
+    x, y = jax.vmap(lambda s, v: si.transitions(s, v, v + 0.01, r.env_params))(st.s, st.v)
+    mask = jnp.ones((c.config.num_envs,), bool)
+
+    def body(state, k):
+        return c.estimator.observe(k, T._placed_models(c, state), x, y, mask)
+
+    return jax.lax.scan(body, r.si_state, step_keys(c.config))
+
+
+def pieces(cfg, runner, data, mesh=None) -> list:
     """``(name, fn, args)`` of each timed piece of one update of ``cfg``, from its runner
     and :func:`flat_data` of a rollout (arrays, or ``jax.eval_shape`` structures to
-    trace)."""
+    trace); with a :func:`~jaxplatoon.ppo.sharding.model_mesh`, the SI step and the update
+    again with the SI models split over it."""
     c = T.components(cfg)
     c_exact = c._replace(safe_action=safety.make_safe_action("exact"))
     no_si = c.estimator._replace(observe=lambda key, state, x, y, mask: (state, None))
     c_no_si = c._replace(estimator=no_si)
-    keys = step_keys(cfg)
-
-    def si_steps(r):
-        st = r.env_state
-        x, y = jax.vmap(lambda s, v: si.transitions(s, v, v + 0.01, r.env_params))(st.s, st.v)
-        mask = jnp.ones((cfg.num_envs,), bool)
-
-        def body(state, k):
-            return c.estimator.observe(k, state, x, y, mask)
-
-        return jax.lax.scan(body, r.si_state, keys)
-
     T_ = cfg.num_steps
 
     def epochs(c):
@@ -88,15 +97,28 @@ def pieces(cfg, runner, data) -> list:
         )
 
     n_mb = cfg.update_epochs * cfg.num_minibatches
-    return [
+    out = [
         (f"rollout, {T_} steps", rollout(c), (runner,)),
         ("rollout without the SI step", rollout(c_no_si), (runner,)),
         ("rollout with the exact QP", rollout(c_exact), (runner,)),
-        (f"SI step alone, {T_} Adam steps", si_steps, (runner,)),
+        (f"SI step alone, {T_} Adam steps", partial(si_steps, c), (runner,)),
         (f"minibatch epochs, {n_mb} steps", epochs(c), (runner, data)),
         ("minibatch epochs with the exact QP", epochs(c_exact), (runner, data)),
         ("whole update", partial(T.update, c), (runner,)),
     ]
+    if mesh is not None:
+        split = T.components(cfg, model_sharding(cfg, mesh))
+        on_all = place(runner, NamedSharding(mesh, PartitionSpec()))
+        n = mesh.devices.size
+        out += [
+            (f"SI step alone, models split over {n} devices", partial(si_steps, split), (on_all,)),
+            (
+                f"whole update, SI models split over {n} devices",
+                partial(T.update, split),
+                (on_all,),
+            ),
+        ]
+    return out
 
 
 def main():
@@ -110,11 +132,12 @@ def main():
     _, traj = jax.jit(rollout(c))(runner)
     T_, B = cfg.num_steps, cfg.num_envs
     rows = []
-    for name, fn, fn_args in pieces(cfg, runner, flat_data(traj)):
+    mesh = model_mesh() if jax.device_count() > 1 else None
+    for name, fn, fn_args in pieces(cfg, runner, flat_data(traj), mesh):
         compile_s, run_s = timed(fn, *fn_args)
         rows.append({"piece": name, "compile_s": compile_s, "run_ms": 1e3 * run_s})
         print(rows[-1], flush=True)
-    whole = rows[-1]["run_ms"]
+    whole = next(r["run_ms"] for r in rows if r["piece"] == "whole update")
     for r in rows:
         r["share_of_update"] = r["run_ms"] / whole
     mb = T_ * B // cfg.num_minibatches

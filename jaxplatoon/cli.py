@@ -152,19 +152,22 @@ def _say(message) -> None:
     print(message, flush=True)
 
 
-def _mesh(args, make):
+def _mesh(make):
+    """``make()``'s mesh where there are several devices (None: one device)."""
     import jax
 
-    if not args.shard or jax.device_count() == 1:
+    if make is None or jax.device_count() == 1:
         return None
     mesh = make()
-    print(f"split over {mesh.devices.size} devices", flush=True)
+    what = {"models": "the SI models", "members": "the members"}.get(mesh.axis_names[0])
+    print(f"{what or 'the platoons'} split over {mesh.devices.size} devices", flush=True)
     return mesh
 
 
 def _launch(args, run_dir: Path, what: str, table: str, headline: str, make_mesh, run) -> int:
     """Print a complete run's ``table`` instead of training it again; else the headline,
-    the devices with ``--shard``, then ``run(mesh, progress=, report=, finish=)``."""
+    the devices of ``make_mesh()`` (None: one), then ``run(mesh, progress=, report=,
+    finish=)``."""
     from jaxplatoon.runs import finish_run
 
     if (run_dir / "status.json").exists():
@@ -173,7 +176,7 @@ def _launch(args, run_dir: Path, what: str, table: str, headline: str, make_mesh
             print((run_dir / table).read_text())
         return 0
     print(headline)
-    mesh = _mesh(args, make_mesh)
+    mesh = _mesh(make_mesh)
     print("compiling (the first chunk includes jit compilation) ...", flush=True)
     run(mesh, progress=_print_progress, report=_say, finish=finish_run)
     print(f"done: {run_dir}")
@@ -191,11 +194,29 @@ def _train_args(t) -> None:
         "--shard", action="store_true", help="split the platoons over every JAX device (off "
         "by default: one run's large operations already use every core)",
     )  # fmt: skip
+    t.add_argument(
+        "--split-si", action=argparse.BooleanOptionalAction, default=True, help="train the "
+        "identified vehicles' SI models on different JAX devices, bitwise the one-device "
+        "run (default where there are several devices and a learned or RLS estimator)",
+    )  # fmt: skip
+
+
+def _train_mesh(args, cfg: TrainConfig):
+    """What splits a ``train`` run over the devices: ``--shard`` the platoons; by default
+    the SI models where the config has them to split (one process); else nothing."""
+    import jax
+
+    from jaxplatoon.ppo import sharding
+
+    if args.shard:
+        return sharding.platoon_mesh
+    if args.split_si and sharding.splits_models(cfg) and jax.process_count() == 1:
+        return sharding.model_mesh
+    return None
 
 
 def _train(args) -> int:
     from jaxplatoon.ppo.run import train_run
-    from jaxplatoon.ppo.sharding import platoon_mesh
 
     cfg = _config(args)
     run_dir = Path(args.run_dir or f"runs/{cfg.controller}_{args.preset}_seed{args.seed}")
@@ -205,7 +226,7 @@ def _train(args) -> int:
         f"QP {cfg.qp_method}, estimator {cfg.estimator_kind}; run directory {run_dir}"
     )
     return _launch(
-        args, run_dir, "train", "eval.md", headline, platoon_mesh,
+        args, run_dir, "train", "eval.md", headline, _train_mesh(args, cfg),
         lambda mesh, **io: train_run(cfg, run_dir, seed=args.seed, mesh=mesh, **io),
     )  # fmt: skip
 
@@ -214,6 +235,7 @@ def _train(args) -> int:
 
 
 def _sweep_args(w) -> None:
+    from jaxplatoon.ppo.loop import BATCHINGS
     from jaxplatoon.ppo.sweep import SWEEPABLE
 
     _add_config_options(w)
@@ -228,6 +250,10 @@ def _sweep_args(w) -> None:
     w.add_argument("--seeds", type=int, default=1, help="seeds per grid point (default 1)")
     w.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
     w.add_argument("--run-dir", help="default: runs/sweep_<controller>_<preset>")
+    w.add_argument(
+        "--batching", choices=BATCHINGS, default="map", help="map: members one after another "
+        "on each device, each bitwise its own train --seed (default); vmap: at once",
+    )  # fmt: skip
     w.add_argument(
         "--shard", action=argparse.BooleanOptionalAction, default=True, help="split the "
         "members over every JAX device, padded with copies where uneven (default; "
@@ -259,7 +285,7 @@ def _sweep(args) -> int:
     if args.seeds < 1:
         return _error(f"--seeds must be >= 1, got {args.seeds}")
     seeds = tuple(range(args.seed, args.seed + args.seeds))
-    sweep = Sweep(_config(args), _parse_grid(args.grid), seeds)
+    sweep = Sweep(_config(args), _parse_grid(args.grid), seeds, batching=args.batching)
     cfg = sweep.base
     run_dir = Path(args.run_dir or f"runs/sweep_{cfg.controller}_{args.preset}")
     headline = (
@@ -269,7 +295,8 @@ def _sweep(args) -> int:
     )
     return _launch(
         args, run_dir, "sweep", "summary.md", headline + " (the best member goes to best/)",
-        member_mesh, lambda mesh, **io: sweep_run(sweep, run_dir, mesh=mesh, **io),
+        member_mesh if args.shard else None,
+        lambda mesh, **io: sweep_run(sweep, run_dir, mesh=mesh, **io),
     )  # fmt: skip
 
 

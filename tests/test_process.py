@@ -72,3 +72,21 @@ def test_cli_refuses_a_bad_or_late_count(capsys):
     late = len(jax.devices()) + 1  # this process's JAX already runs
     assert cli.main(["--host-devices", str(late), "evaluate", "--controller", "nope"]) == 2
     assert "already runs with" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "flags, mesh",
+    [
+        ([], "model_mesh"),  # safe_rl_si, learned models: split them
+        (["--estimator", "rls"], "model_mesh"),
+        (["--no-split-si"], None),
+        (["--shard"], "platoon_mesh"),
+        (["--controller", "ppo"], None),  # no SI models
+        (["--controller", "safe_rl"], None),  # the nominal model: nothing learned
+        (["--heterogeneous"], None),  # per-platoon models: split, they round differently
+    ],
+)
+def test_train_splits_the_si_models_by_default_where_it_keeps_the_result(flags, mesh):
+    args = cli.build_parser().parse_args(["train", "--preset", "paper", *flags])
+    got = cli._train_mesh(args, cli._config(args))
+    assert (got and got.__name__) == mesh

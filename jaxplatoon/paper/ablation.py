@@ -30,7 +30,7 @@ from jaxplatoon.analysis import fmt_ci
 from jaxplatoon.config import REWARD_PRESETS
 from jaxplatoon.io import atomic_write_text, markdown_table
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.sweep import Sweep, sweep_run
+from jaxplatoon.ppo.sweep import Sweep, set_aside_stale, sweep_run
 from jaxplatoon.ppo.train import PolicyParts, mean_at_equilibrium, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
@@ -154,6 +154,7 @@ def train(base: TrainConfig, variants, seeds: int, out: Path, report=print, mesh
                 f"steps/s over {row['members']} members, {row['elapsed_s']:.0f} s"
             )
 
+        set_aside_stale(out / name, sweep, report)  # one trained with other options
         runner, rows, _ = sweep_run(
             sweep,
             out / name,

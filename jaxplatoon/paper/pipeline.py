@@ -93,24 +93,6 @@ SMOKE = ReproduceConfig(
 # ---- stage 1: training ----------------------------------------------------------------
 
 
-def _set_aside_stale(run_dir: Path, sweep, report) -> None:
-    """Move ``run_dir`` aside (kept, renamed) unless it holds ``sweep`` or nothing."""
-    from jaxplatoon.ppo.sweep import Sweep
-
-    if not run_dir.exists():
-        return
-    spec = run_dir / "sweep.json"
-    try:
-        why = "a different configuration"
-        if Sweep.from_dict(json.loads(spec.read_text()), where=str(spec)) == sweep:
-            return
-    except (OSError, ValueError) as err:
-        why = f"an unreadable sweep.json ({err})"
-    aside = run_dir.with_name(f"{run_dir.name}.superseded-{time.strftime('%Y%m%dT%H%M%S')}")
-    run_dir.rename(aside)
-    report(f"  {sweep.base.controller}: {run_dir} holds {why}; moved it to {aside}")
-
-
 def _per_seed_column(rows, key: str, seeds: int) -> np.ndarray:
     """Metric ``key`` of a sweep's rows as a (seeds, updates, ...) array."""
     column = np.asarray([r[key] for r in rows])  # (updates, seeds, ...), or (updates,)
@@ -128,10 +110,10 @@ def _train_one(
     a directory holding another configuration is set aside first. Returns ``(runner with
     a leading seed axis, metrics dict of (seeds, updates) arrays and "wall_s")``, or None
     when ``stop_after_updates`` ended it early (as a kill would)."""
-    from jaxplatoon.ppo.sweep import Sweep, sweep_run
+    from jaxplatoon.ppo.sweep import Sweep, set_aside_stale, sweep_run
 
     sweep = Sweep(config, seeds=tuple(range(seeds)), batching="map")
-    _set_aside_stale(run_dir, sweep, report)
+    set_aside_stale(run_dir, sweep, report)
     if (run_dir / "status.json").exists():
         report(f"  {config.controller}: reusing the complete run in {run_dir}")
 

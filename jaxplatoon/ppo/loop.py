@@ -15,10 +15,11 @@ Every file is replaced atomically and orbax finalises a checkpoint only once com
 run killed anywhere resumes and ends with the parameters and rows of an uninterrupted one.
 
 A job trains one seed (rows of scalars) or several members stacked on a leading axis
-(rows of lists over the members). Members are batched by ``jax.vmap`` (fastest) or run one
-after another by ``jax.lax.map`` (:data:`BATCHINGS`): each member then computes exactly
-what ``train --seed`` computes for it, bit for bit (vmapped matrix products round
-differently), and a mesh splits the members over devices, each device mapping its own.
+(rows of lists over the members). Members run one after another by ``jax.lax.map`` or at
+once by ``jax.vmap`` (:data:`BATCHINGS`). Mapped, each member computes exactly what
+``train --seed`` computes for it, bit for bit (vmapped matrix products round differently),
+and a mesh splits the members over devices, each device mapping its own (members that do
+not split evenly are padded: :func:`member_job`).
 """
 
 from __future__ import annotations

@@ -22,12 +22,13 @@ from functools import partial
 from pathlib import Path
 
 import jax
+from jax.sharding import NamedSharding, PartitionSpec
 
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.checkpoint import read_config, write_config
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.loop import Job, run_loop
-from jaxplatoon.ppo.sharding import fetch, runner_shardings
+from jaxplatoon.ppo.sharding import MODELS, fetch, model_sharding, runner_shardings
 from jaxplatoon.ppo.train import make_trainer
 
 
@@ -56,9 +57,10 @@ def train_run(
         ``status.json`` is written (the CLI's: :func:`jaxplatoon.runs.finish_run`, the
         training curve and the evaluation); None: nothing more.
       mesh: a :func:`jaxplatoon.ppo.sharding.platoon_mesh` to split the platoons over its
-        devices (None: one device). The same program runs either way, and the checkpoints
-        restore on any number of devices. After ``jax.distributed.initialize`` the mesh may
-        span several processes (hosts): each calls ``train_run`` alike on a shared run
+        devices, or a :func:`~jaxplatoon.ppo.sharding.model_mesh` to split the SI models
+        (bitwise the one-device run); None: one device. The checkpoints restore on any
+        number of devices. After ``jax.distributed.initialize`` a platoon mesh may span
+        several processes (hosts): each calls ``train_run`` alike on a shared run
         directory; process 0 writes the files, and every process its checkpoint shards.
     """
     run_dir = Path(run_dir)
@@ -74,14 +76,20 @@ def train_run(
         if fresh:
             write_config(d, config, seed)
 
-    init, update = make_trainer(config)
+    split_models = mesh is not None and mesh.axis_names == (MODELS,)
+    if split_models:  # the runner on every device, each training its own SI models
+        init, update = make_trainer(config, model_sharding(config, mesh))
+        shardings = lambda abstract, mesh: NamedSharding(mesh, PartitionSpec())  # noqa: E731
+    else:
+        init, update = make_trainer(config)
+        shardings = lambda abstract, mesh: runner_shardings(config, mesh, abstract)  # noqa: E731
     job = Job(
         config,
         partial(init, jax.random.key(seed)),
         update,
         f"training {config.controller} on {config.num_envs} platoons",
         write_spec,
-        shardings=lambda abstract, mesh: runner_shardings(config, mesh, abstract),
+        shardings=shardings,
     )
     runner, rows, seconds = run_loop(
         job, run_dir, progress=progress, report=report,

@@ -15,6 +15,11 @@ Example, 2 CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``):
     runner = shard_runner(jax.jit(init)(key), config, platoon_mesh())
     runner, metrics = jax.jit(make_chunk(update, 8))(runner, 8)
 
+One run can split its online-identification models instead (:func:`model_mesh`): the
+identified vehicles' models are independent within a step, so each device trains its own
+(:func:`model_sharding`); the rest of the program runs on every device alike, and only the
+models' predictions travel. The result is the one-device run's, bit for bit.
+
 A sweep (:mod:`jaxplatoon.ppo.sweep`) splits its members instead, over a
 :func:`member_mesh`: the leading member axis of every runner leaf goes on the devices
 (:func:`jaxplatoon.ppo.loop.member_job`, which pads an uneven split).
@@ -36,6 +41,7 @@ from jaxplatoon.ppo.train import RunnerState
 
 AXIS = "platoons"
 MEMBERS = "members"
+MODELS = "models"
 
 
 def platoon_mesh(devices=None) -> Mesh:
@@ -133,3 +139,26 @@ def member_mesh(devices=None) -> Mesh:
     """A one-axis mesh named ``"members"`` over ``devices`` (default: all devices)."""
     devices = jax.devices() if devices is None else list(devices)
     return Mesh(np.array(devices), (MEMBERS,))
+
+
+def model_mesh(devices=None) -> Mesh:
+    """A one-axis mesh named ``"models"`` over ``devices`` (default: all devices): one
+    run's SI models split over them (:func:`model_sharding`)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.array(devices), (MODELS,))
+
+
+def splits_models(config: TrainConfig) -> bool:
+    """Whether ``train`` splits ``config``'s SI models by default: a learned or RLS
+    estimator with one model per position for all platoons. (Per-platoon models, with
+    heterogeneous drivers, split too, but the split program then rounds the PPO losses
+    differently in the last bits.)"""
+    return config.estimator_kind in ("learned", "rls") and not config.platoon.heterogeneous
+
+
+def model_sharding(config: TrainConfig, mesh: Mesh) -> NamedSharding:
+    """The sharding of the estimator's state on a :func:`model_mesh`: the positions' axis
+    (the leading one, after the platoons' with heterogeneous drivers) over the devices,
+    padded by XLA where the positions do not split evenly (3 over 2 devices)."""
+    lead = (None,) if config.platoon.heterogeneous else ()
+    return NamedSharding(mesh, PartitionSpec(*lead, mesh.axis_names[0]))

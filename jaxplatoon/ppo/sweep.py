@@ -34,6 +34,7 @@ import itertools
 import json
 import math
 import shutil
+import time
 from pathlib import Path
 
 import jax
@@ -94,9 +95,11 @@ class Sweep:
     # instead of a grid, an explicit list of points: (((name, value), ...), ...), e.g. the
     # variants of an ablation that are no product (a coupling with or without a weight)
     point_list: tuple = ()
-    # how the members are batched (jaxplatoon.ppo.loop.BATCHINGS): "vmap", the fastest, or
-    # "map", one after another, each member then bit for bit its own `train --seed`
-    batching: str = "vmap"
+    # how the members are batched (jaxplatoon.ppo.loop.BATCHINGS): "map", one after
+    # another (each device its own), each member bit for bit its own `train --seed` on any
+    # number of devices; or "vmap", at once, which rounds differently (benchmarks/results/
+    # train_throughput.md: map is the faster on 2 host devices for SI runs)
+    batching: str = "map"
 
     def __post_init__(self):
         if self.batching not in BATCHINGS:
@@ -161,8 +164,7 @@ class Sweep:
         }
         if self.point_list:
             doc["points"] = [[[n, v] for n, v in p] for p in self.point_list]
-        if self.batching != "vmap":
-            doc["batching"] = self.batching
+        doc["batching"] = self.batching
         return doc
 
     @classmethod
@@ -176,6 +178,7 @@ class Sweep:
         try:
             points = tuple(tuple((n, v) for n, v in p) for p in doc.get("points", ()))
             grid = tuple((n, tuple(vs)) for n, vs in doc["grid"])
+            # a sweep.json without the key was written when vmap was the only batching
             return cls(base, grid, tuple(doc["seeds"]), points, doc.get("batching", "vmap"))
         except (TypeError, ValueError) as err:
             raise ValueError(f"{where}: {err}") from None
@@ -323,6 +326,25 @@ def _write_best(sweep: Sweep, runner, rows, entry, run_dir: Path, finish, report
     if best.exists():
         shutil.rmtree(best)
     tmp.rename(best)
+
+
+def set_aside_stale(run_dir, sweep: Sweep, report=print) -> None:
+    """Move ``run_dir`` aside (kept, renamed ``<name>.superseded-<time>``) unless it holds
+    ``sweep`` or nothing: for callers that train a sweep into a fixed directory (the
+    reproduction) and must not stop at one trained with other options."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        return
+    spec = run_dir / "sweep.json"
+    try:
+        why = "a different configuration"
+        if Sweep.from_dict(json.loads(spec.read_text()), where=str(spec)) == sweep:
+            return
+    except (OSError, ValueError) as err:
+        why = f"an unreadable sweep.json ({err})"
+    aside = run_dir.with_name(f"{run_dir.name}.superseded-{time.strftime('%Y%m%dT%H%M%S')}")
+    run_dir.rename(aside)
+    report(f"  {sweep.base.controller}: {run_dir} holds {why}; moved it to {aside}")
 
 
 def sweep_run(

@@ -167,6 +167,8 @@ class Components(NamedTuple):
     with its QP method, or the identity filter for PPO without one), ``estimator`` the
     :class:`jaxplatoon.si.Estimator` of the config's SI kind, ``tx`` the optimiser (its
     learning rate in its state) and ``hyper`` the config's own :class:`Hyper`.
+    ``si_sharding``, where set, places the estimator's state on every SI step
+    (:func:`jaxplatoon.ppo.sharding.model_sharding`: each device trains its own models).
     """
 
     config: TrainConfig
@@ -174,6 +176,7 @@ class Components(NamedTuple):
     estimator: si.Estimator
     tx: optax.GradientTransformation
     hyper: Hyper
+    si_sharding: object = None
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
@@ -214,7 +217,7 @@ def runner_hyper(c: Components, runner: RunnerState) -> Hyper:
     return c.hyper._replace(**runner.hyper)
 
 
-def components(config: TrainConfig) -> Components:
+def components(config: TrainConfig, si_sharding=None) -> Components:
     """The safety layer, the estimator and the optimiser a config asks for."""
     method = config.qp_method if config.has_layer else None
     pc = config.platoon
@@ -231,6 +234,7 @@ def components(config: TrainConfig) -> Components:
         estimator,
         make_optimizer(config),
         hyper(config),
+        si_sharding,
     )
 
 
@@ -387,8 +391,9 @@ def env_step(
         in_axes=(0, 0, 0, p_axis),
     )(st0.s, st0.v, info["accel"], env_params)
     si_state, _ = c.estimator.observe(
-        k_si, runner.si_state, x, y, ~(info["collided"] | was_collided)
+        k_si, _placed_models(c, runner.si_state), x, y, ~(info["collided"] | was_collided)
     )
+    si_state = _placed_models(c, si_state)
     ep_return = runner.ep_return + reward
     done = term | trunc
     # reward_penalty: the layer's correction of the executed sample costs learning reward
@@ -418,6 +423,13 @@ def env_step(
         env_state=nxt, obs=obs, si_state=si_state, ep_return=jnp.where(done, 0.0, ep_return)
     )
     return runner, tr
+
+
+def _placed_models(c: Components, si_state):
+    """``si_state`` on ``c.si_sharding`` (each device its own models), where set."""
+    if c.si_sharding is None or si_state is None:
+        return si_state
+    return jax.lax.with_sharding_constraint(si_state, c.si_sharding)
 
 
 def loss_fn(c: Components, h: Hyper, agent, mb: Transition, adv, targets, env_params_mb):
@@ -571,14 +583,16 @@ def update(c: Components, runner: RunnerState):
     return runner, metrics
 
 
-def make_trainer(config: TrainConfig):
+def make_trainer(config: TrainConfig, si_sharding=None):
     """Returns ``(init(key) -> RunnerState, update(runner) -> (runner, metrics))``.
 
     ``update`` is one PPO update (rollout, GAE, epochs of minibatch steps); ``train`` of
     :func:`make_train` scans it ``num_updates`` times. Both are pure; ``init`` takes an
     optional :class:`Hyper` (default: the config's own values), which the runner keeps.
+    ``si_sharding`` splits the SI models over devices (:class:`Components`; the runner
+    must then be placed on the same devices).
     """
-    c = components(config)
+    c = components(config, si_sharding)
     return partial(init_runner, c), partial(update, c)
 
 

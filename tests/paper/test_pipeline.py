@@ -13,6 +13,7 @@ from jaxplatoon.paper import ablation, claims
 from jaxplatoon.paper import pipeline as reproduce
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.run import train_run
+from jaxplatoon.ppo.sweep import set_aside_stale
 
 CFG = TrainConfig(
     controller="safe_rl_si",
@@ -46,13 +47,13 @@ def test_a_directory_of_another_configuration_is_set_aside(tmp_path):
     other = Sweep(CFG.replace(lr=1e-4), seeds=(0, 1), batching="map")
     (run_dir / "sweep.json").write_text(json.dumps(other.to_dict()))
     mine = Sweep(CFG, seeds=(0, 1), batching="map")
-    reproduce._set_aside_stale(run_dir, mine, events.append)
+    set_aside_stale(run_dir, mine, events.append)
     aside = [p for p in tmp_path.iterdir() if ".superseded-" in p.name]
     assert not run_dir.exists() and len(aside) == 1 and (aside[0] / "sweep.json").exists()
     assert any("a different configuration" in e for e in events)
     run_dir.mkdir()  # its own sweep stays where it is
     (run_dir / "sweep.json").write_text(json.dumps(mine.to_dict()))
-    reproduce._set_aside_stale(run_dir, mine, events.append)
+    set_aside_stale(run_dir, mine, events.append)
     assert (
         run_dir.exists() and len([p for p in tmp_path.iterdir() if ".superseded-" in p.name]) == 1
     )

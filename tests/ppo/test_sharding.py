@@ -76,6 +76,18 @@ SCRIPT = textwrap.dedent(
         x.dtype, jax.dtypes.prng_key) else x) for x in jax.tree.leaves(t)]
     for a, b in zip(bits(r1), bits(jax.tree.map(lambda x: x[1], r3)), strict=True):
         np.testing.assert_array_equal(a, b)
+    # one seed with its 3 SI models split over the 2 devices (XLA pads them to 2 each):
+    # bitwise the one-device run, and it restores like any run
+    from jaxplatoon.ppo.sharding import model_mesh
+    d = tempfile.mkdtemp()
+    r4, rows4 = train_run(hom, d, seed=1, mesh=model_mesh(), **quiet)
+    assert rows4 == rows
+    for a, b in zip(bits(r1), bits(r4), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len(jax.tree.leaves(r4.si_state)[0].sharding.device_set) == 2
+    _, restored = load_run(d)
+    for a, b in zip(bits(r4), bits(restored), strict=True):
+        np.testing.assert_array_equal(a, b)
     # the safety layer's IPM on a batch split over the devices, above one block
     # (arrow.BLOCK_LANES): each device solves its own lanes of every block, no all-gather
     from jax.sharding import NamedSharding, PartitionSpec
