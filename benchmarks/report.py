@@ -211,7 +211,7 @@ def main():
     rate = {
         r["controller"]: r["env_steps_per_s"]
         for r in (train["rows"] if train else [])
-        if r["seeds"] == 1
+        if r["seeds"] == 1 and r.get("devices", 1) == 1  # the share of one device's peak
     }
     rows = []
     for controller in ("ppo", "safe_rl", "safe_rl_si"):

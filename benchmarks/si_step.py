@@ -101,6 +101,28 @@ def vehicle_parallel(mesh, step):
     )
 
 
+def constrained(mesh):
+    """As ``train`` splits the models (:func:`jaxplatoon.ppo.sharding.model_sharding`): the
+    vmapped step with the models' axis constrained to the devices (XLA pads 3 to 2 each),
+    the predictions gathered every step."""
+    from jax.sharding import NamedSharding
+
+    split, whole = NamedSharding(mesh, PartitionSpec("v")), NamedSharding(mesh, PartitionSpec())
+    x0 = jnp.array([[S_STAR, V_STAR, V_STAR]])
+
+    def run(ms, key):
+        def body(i, carry):
+            ms, salt = carry
+            k = jax.random.fold_in(key, i + (salt * 0).astype(jnp.int32))
+            ms = jax.lax.with_sharding_constraint(vmapped(ms, k), split)
+            pred = jax.vmap(lambda m: learned.predict(m.weights, x0, CFG, S_STAR, V_STAR))(ms)
+            return ms, salt + jnp.sum(jax.lax.with_sharding_constraint(pred, whole))
+
+        return jax.lax.fori_loop(0, STEPS, body, (ms, jnp.float32(0)))[0]
+
+    return jax.jit(run)
+
+
 def matmul_floor(n: int):
     """The matrix products of ``n`` models' steps alone: forward (x W), backward (dy W' and
     x' dy) for each layer, at batch 256, in a loop that keeps them live."""
@@ -169,10 +191,15 @@ def main():
     row("1 vehicle", 1, 1, best(loop(vmapped), models(1), key))
     row("3 vehicles, vmapped (the trainer's)", 1, 3, best(loop(vmapped), three, key))
     row("3 vehicles, unrolled", 1, 3, best(loop(unrolled), three, key))
+    on_all = jax.device_put(three, jax.sharding.NamedSharding(mesh, PartitionSpec()))
+    row(
+        "3 vehicles over 2 devices, vmapped, XLA-padded (as train splits them)",
+        2, 3, best(constrained(mesh), on_all, key),
+    )  # fmt: skip
     padded = models(4)  # 3 vehicles + 1 copy: 2 per device
     on_mesh = jax.device_put(padded, jax.sharding.NamedSharding(mesh, PartitionSpec("v")))
     row(
-        "3 vehicles over 2 devices (padded to 2 each), gathered every step",
+        "3 vehicles over 2 devices, unrolled 2 each (shard_map, padded), gathered every step",
         2, 3, best(vehicle_parallel(mesh, unrolled), on_mesh, key),
     )  # fmt: skip
     eight = models(8 * VEHICLES)

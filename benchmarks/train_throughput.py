@@ -99,6 +99,7 @@ def main():
     ap.add_argument("--controllers", default="ppo,safe_rl,safe_rl_si")
     ap.add_argument("--batchings", default="vmap,map", help="how several seeds are batched")
     ap.add_argument("--qp", default="ipm", help="QP method of the safety layer")
+    ap.add_argument("--out", default="train_throughput", help="name of the result files")
     ap.add_argument("--one", nargs=3, metavar=("CONTROLLER", "SEEDS", "BATCHING"),
                     help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args()
@@ -116,11 +117,11 @@ def main():
             for batching in args.batchings.split(",") if seeds > 1 else ["-"]:
                 for devices in sorted({1, cores()}):
                     rows.append(one(controller, seeds, batching, devices, args))
-                    write(meta, rows)  # after every row, so an interrupted run keeps its table
+                    write(meta, rows, args.out)  # after every row: an interrupted run keeps it
             if seeds == 1 and controller == "safe_rl_si" and cores() > 1:
                 # N devices, the models not split: what the split itself gives
                 rows.append(one(controller, 1, "unsplit", cores(), args))
-                write(meta, rows)
+                write(meta, rows, args.out)
 
 
 def one(controller, seeds, batching, devices, args) -> dict:
@@ -136,7 +137,7 @@ def one(controller, seeds, batching, devices, args) -> dict:
     return row
 
 
-def write(meta, rows):
+def write(meta, rows, name="train_throughput"):
     from _common import save
 
     for r in rows:  # against the same configuration on one device, measured in this run
@@ -150,7 +151,7 @@ def write(meta, rows):
         ]
         r["ratio_to_1_device"] = r["env_steps_per_s"] / ones[0] if ones else None
     save(
-        "train_throughput",
+        name,
         meta,
         rows,
         [

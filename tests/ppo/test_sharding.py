@@ -10,6 +10,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 SCRIPT = textwrap.dedent(
     """
     import jax, numpy as np
@@ -61,33 +63,6 @@ SCRIPT = textwrap.dedent(
             np.testing.assert_allclose(a[k], np.asarray(b[k])[..., 0] if k != "update" else b[k],
                                        rtol=1e-4, atol=1e-5, err_msg=k)
     assert len(r2.agent["log_std"].sharding.device_set) == 2
-    # 3 mapped seeds of the paper's platoon on 2 devices: padded to 4, the copy dropped;
-    # each member is its own train --seed bit for bit (seed 1 here), and the runner holds
-    # the 3 members. (With heterogeneous drivers the split program rounds the PPO losses
-    # differently in the last bits.)
-    hom = cfg.replace(platoon=jp.PlatoonConfig(), estimator="learned")
-    r1, rows = train_run(hom, tempfile.mkdtemp(), seed=1, **quiet)
-    r3, rows3, _ = sweep_run(Sweep(hom, seeds=(0, 1, 2), batching="map"), tempfile.mkdtemp(),
-                             mesh=member_mesh(), **quiet)
-    assert all(len(r["mean_return"]) == 3 for r in rows3)
-    for a, b in zip(rows, rows3, strict=True):
-        assert all(a[k] == (b[k][1] if k != "update" else b[k]) for k in a), (a, b)
-    bits = lambda t: [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
-        x.dtype, jax.dtypes.prng_key) else x) for x in jax.tree.leaves(t)]
-    for a, b in zip(bits(r1), bits(jax.tree.map(lambda x: x[1], r3)), strict=True):
-        np.testing.assert_array_equal(a, b)
-    # one seed with its 3 SI models split over the 2 devices (XLA pads them to 2 each):
-    # bitwise the one-device run, and it restores like any run
-    from jaxplatoon.ppo.sharding import model_mesh
-    d = tempfile.mkdtemp()
-    r4, rows4 = train_run(hom, d, seed=1, mesh=model_mesh(), **quiet)
-    assert rows4 == rows
-    for a, b in zip(bits(r1), bits(r4), strict=True):
-        np.testing.assert_array_equal(a, b)
-    assert len(jax.tree.leaves(r4.si_state)[0].sharding.device_set) == 2
-    _, restored = load_run(d)
-    for a, b in zip(bits(r4), bits(restored), strict=True):
-        np.testing.assert_array_equal(a, b)
     # the safety layer's IPM on a batch split over the devices, above one block
     # (arrow.BLOCK_LANES): each device solves its own lanes of every block, no all-gather
     from jax.sharding import NamedSharding, PartitionSpec
@@ -110,11 +85,60 @@ SCRIPT = textwrap.dedent(
 )
 
 
-def test_two_devices_equal_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+BITWISE = textwrap.dedent(
+    """
+    import tempfile
+    import jax, numpy as np
+    assert len(jax.devices()) == 2, jax.devices()
+    from jaxplatoon.ppo import TrainConfig
+    from jaxplatoon.ppo.checkpoint import load_run
+    from jaxplatoon.ppo.run import train_run
+    from jaxplatoon.ppo.sharding import member_mesh, model_mesh
+    from jaxplatoon.ppo.sweep import Sweep, sweep_run
+    quiet = dict(report=lambda s: None)
+    hom = TrainConfig(num_envs=8, num_steps=32, total_timesteps=8 * 32 * 2, update_epochs=1,
+                      num_minibatches=2, qp_method="exact", updates_per_chunk=2,
+                      controller="safe_rl_si", estimator="learned")
+    # 3 mapped seeds of the paper's platoon on 2 devices: padded to 4, the copy dropped;
+    # each member is its own train --seed bit for bit (seed 1 here), and the runner holds
+    # the 3 members. (With heterogeneous drivers the split program rounds the PPO losses
+    # differently in the last bits.)
+    r1, rows = train_run(hom, tempfile.mkdtemp(), seed=1, **quiet)
+    r3, rows3, _ = sweep_run(Sweep(hom, seeds=(0, 1, 2), batching="map"), tempfile.mkdtemp(),
+                             mesh=member_mesh(), **quiet)
+    assert all(len(r["mean_return"]) == 3 for r in rows3)
+    for a, b in zip(rows, rows3, strict=True):
+        assert all(a[k] == (b[k][1] if k != "update" else b[k]) for k in a), (a, b)
+    bits = lambda t: [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
+        x.dtype, jax.dtypes.prng_key) else x) for x in jax.tree.leaves(t)]
+    for a, b in zip(bits(r1), bits(jax.tree.map(lambda x: x[1], r3)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # one seed with its 3 SI models split over the 2 devices (XLA pads them to 2 each):
+    # bitwise the one-device run, and it restores like any run
+    d = tempfile.mkdtemp()
+    r4, rows4 = train_run(hom, d, seed=1, mesh=model_mesh(), **quiet)
+    assert rows4 == rows
+    for a, b in zip(bits(r1), bits(r4), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len(jax.tree.leaves(r4.si_state)[0].sharding.device_set) == 2
+    _, restored = load_run(d)
+    for a, b in zip(bits(r4), bits(restored), strict=True):
+        np.testing.assert_array_equal(a, b)
+    print("SHARDED OK")
+    """
+)
+
+
+@pytest.mark.parametrize("script", ["SCRIPT", "BITWISE"])
+def test_two_devices_equal_one_device(script):
+    """SCRIPT: the platoons, a vmapped sweep's members and the IPM's lanes split, to float
+    tolerance; BITWISE: mapped members (padded) and the SI models split, bit for bit."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    env = dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count=2")
     r = subprocess.run(
-        [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=500
-    )
+        [sys.executable, "-c", globals()[script]], capture_output=True, text=True, env=env,
+        timeout=500,
+    )  # fmt: skip
     assert r.returncode == 0 and "SHARDED OK" in r.stdout, r.stderr[-3000:]
 
 
