@@ -309,3 +309,22 @@ def test_the_follower_slack_weight_sets_how_much_of_a_violation_u_corrects(metho
     np.testing.assert_allclose(float(want[0]) * tau / violation, 0.09 / 1.09, rtol=1e-6)
     with pytest.raises(ValueError, match="slack_weight must be > 0"):
         safety.safety_filter(u_rl, st, f_hat, k, PARAMS, method=method, slack_weight=0.0)
+
+
+def test_a_far_off_follower_row_does_not_loosen_the_cav_row():
+    """A state the falsifier found (jaxplatoon.falsify.guarantee): the CAV on its CBF's
+    boundary under full throttle, a follower's gap at -696 m after a collision behind it.
+    The polish's feasibility check once scaled with the largest |h| of all rows, accepted
+    u = a_max 0.007 m/s^2 above the CAV's bound, and h_c left the safe set."""
+    s = jnp.array([20.0, -132.7425, 6.1482, 14.7255, -696.373])
+    v = jnp.array([6.0, 21.9916, 20.4938, 8.3725, 45.3999])
+    st = jp.EnvState(s=s, v=v, t=jnp.int32(0))
+    k = cbf.gains(cbf.init_cbf_params(NF), PARAMS.dt)
+    f_hat = jp.true_accelerations(st, PARAMS)
+    u, info = jax.jit(lambda: safety.safety_filter(5.0, st, f_hat, k, PARAMS))()
+    u_exact, _ = safety.safety_filter(5.0, st, f_hat, k, PARAMS, method="exact")
+    t = cbf.cbf_terms(s, v, f_hat, k, 2, PARAMS.tau, PARAMS.a_min, PARAMS.a_max)
+    assert float(t.ub_cbf) < 5.0 - 1e-3  # the CAV's row binds, not the actuator's
+    assert not bool(info.infeasible)
+    assert float(u) <= float(t.ub_cbf) + 1e-5
+    np.testing.assert_allclose(float(u), float(u_exact), atol=1e-5)

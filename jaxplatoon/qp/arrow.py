@@ -253,11 +253,15 @@ def _search(qp: ArrowQP, z, s, refinements: int = 2):
     """:func:`active_set` with the closed-form point on the final set:
     ``(active, valid, x, y)``."""
     qp, z, s = jax.lax.stop_gradient((qp, z, s))
-    tol = 32 * jnp.finfo(qp.h.dtype).eps * (1.0 + jnp.max(jnp.abs(qp.h), 0))
+    eps = 32 * jnp.finfo(qp.h.dtype).eps
+    tol = eps * (1.0 + jnp.max(jnp.abs(qp.h), 0))
+    # each row's feasibility to its own scale: a far-off row (a follower's gap after a
+    # collision, |h| ~ 10^3) must not loosen the check of the CAV's row (|h| ~ 1)
+    row_tol = eps * (1.0 + jnp.abs(qp.h))
     active = z > s
     for it in range(refinements + 1):
         x, y, lam = _equality_solution(qp, active)
-        violated = _gx(qp, x, y) > qp.h + tol
+        violated = _gx(qp, x, y) > qp.h + row_tol
         negative = lam < -tol
         ok = ~jnp.any(violated | negative, 0) & jnp.isfinite(x) & jnp.all(jnp.isfinite(y), 0)
         if it < refinements:
