@@ -52,6 +52,26 @@ def _seed_key(rng: np.random.Generator) -> jax.Array:
     return jax.random.key(int(rng.integers(0, 2**31 - 1)))
 
 
+def validated_actions(action, count: int, what: str) -> np.ndarray:
+    """``action`` as ``count`` finite float32 accelerations (count,), or a ``ValueError``
+    naming the problem: not numbers (booleans, strings, objects, complex), the wrong
+    shape, or NaN/inf. One platoon takes a scalar, (1,) or (1, 1); several take (count,)
+    or (count, 1)."""
+    arr = np.asarray(action)
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{what}: the action must be real numbers, got dtype {arr.dtype}")
+    shapes = {(count,), (count, 1)} | ({(), (1, 1)} if count == 1 else set())
+    if arr.shape not in shapes:
+        raise ValueError(
+            f"{what}: the action must be {count} acceleration(s) of shape "
+            f"{' or '.join(map(str, sorted(shapes, key=len)))}, got shape {arr.shape}"
+        )
+    u = arr.astype(np.float32).reshape(count)
+    if not np.isfinite(u).all():
+        raise ValueError(f"{what}: the action must be finite, got {arr.tolist()}")
+    return u
+
+
 def _info(info: dict) -> dict:
     return {k: np.asarray(v) for k, v in info.items()}
 
@@ -89,9 +109,7 @@ class PlatoonEnv(gym.Env):
     def step(self, action):
         if self.state is None:
             raise RuntimeError("PlatoonEnv.step called before reset()")
-        u = np.asarray(action, np.float32).reshape(-1)
-        if u.size != 1:
-            raise ValueError(f"the action is one acceleration, got shape {np.shape(action)}")
+        u = validated_actions(action, 1, "PlatoonEnv.step")
         self._key, k = jax.random.split(self._key)
         obs, self.state, reward, term, trunc, info = _step(
             k, self.state, jnp.float32(u[0]), self.params
@@ -178,12 +196,7 @@ class PlatoonVectorEnv(VectorEnv):
     def step(self, actions):
         if self.state is None:
             raise RuntimeError("PlatoonVectorEnv.step called before reset()")
-        u = np.asarray(actions, np.float32).reshape(-1)
-        if u.shape != (self.num_envs,):
-            raise ValueError(
-                f"expected one acceleration per platoon ({self.num_envs}), "
-                f"got shape {np.shape(actions)}"
-            )
+        u = validated_actions(actions, self.num_envs, "PlatoonVectorEnv.step")
         self._key, k = jax.random.split(self._key)
         obs, self.state, reward, term, trunc, info = self._vstep(
             jax.random.split(k, self.num_envs), self.state, jnp.asarray(u), self.params
@@ -231,6 +244,6 @@ class SafetyFilter(gym.ActionWrapper):
         base = self.env.unwrapped
         if base.state is None:
             raise RuntimeError("SafetyFilter.step called before reset()")
-        u_rl = jnp.float32(np.asarray(action, np.float32).reshape(-1)[0])
+        u_rl = jnp.float32(validated_actions(action, 1, "SafetyFilter.step")[0])
         u, self.last_info = self._filter(self.theta_cbf, u_rl, base.state, base.params)
         return np.asarray([u], np.float32)

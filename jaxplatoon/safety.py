@@ -65,6 +65,7 @@ class SafetyInfo:
     infeasible: jax.Array  # bool: hard upper bounds below a_min; u = a_min was executed
     converged: jax.Array  # bool: solver status (True for "exact")
     iterations: jax.Array  # int32 solver iterations (0 for "exact" and "qpax")
+    invalid: jax.Array  # bool: a non-finite input (u_rl, state, f_hat); u = a_min was executed
 
 
 def safety_filter(
@@ -102,7 +103,12 @@ def safety_filter(
 
     When the hard upper bounds (CAV CBF, feasibility, a_max) fall below ``a_min`` the QP is
     infeasible: the filter returns ``u = a_min`` (full braking, the best effort for h_c),
-    sets ``info.infeasible`` and passes a zero gradient. It never raises inside jit.
+    sets ``info.infeasible`` and passes a zero gradient. A non-finite input (NaN or inf in
+    ``u_rl``, the state's spacings or speeds, or ``f_hat``) gets the same fallback, with
+    ``info.invalid`` and ``info.infeasible`` set, every other field finite (computed on
+    the input with its non-finite entries replaced by 0) and a zero gradient. Finite
+    extreme states (spacings at or below 0, speeds of 0 or above any limit) are solved as
+    they are. It never raises inside jit and never returns a NaN.
 
     Example:
       >>> import jax, jaxplatoon as jp
@@ -117,10 +123,14 @@ def safety_filter(
     solve = layer_solver(method)
     dtype = jnp.result_type(state.s.dtype, jnp.float32)
     u_rl = jnp.asarray(u_rl, dtype).reshape(())
+    inputs = (u_rl, jnp.asarray(state.s, dtype), jnp.asarray(state.v, dtype))
+    inputs += (jnp.asarray(f_hat, dtype),)
+    invalid = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in inputs]))
+    u_rl, s, v, f_hat = (jnp.where(jnp.isfinite(x), x, 0.0) for x in inputs)
     terms = cbf.cbf_terms(
-        state.s,
-        state.v,
-        jnp.asarray(f_hat, dtype),
+        s,
+        v,
+        f_hat,
         k,
         params.cav,
         params.tau,
@@ -129,6 +139,7 @@ def safety_filter(
         followers,
     )
     safe_terms, infeasible = cbf.feasible_surrogate(terms)
+    infeasible = infeasible | invalid
     nf = safe_terms.c_followers.shape[-1]
     b = jnp.full((nf,), _positive(slack_weight), dtype)
     u_qp, w, converged, iterations = solve(safe_terms, u_rl, b, dtype, solver_options)
@@ -144,6 +155,7 @@ def safety_filter(
         infeasible=infeasible,
         converged=converged,
         iterations=iterations,
+        invalid=invalid,
     )
     return u, info
 
@@ -221,9 +233,12 @@ def safe_action(theta_cbf: cbf.CBFParams, u, state, f_hat, params, method: str =
 
 def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None, slack_weight=None):
     """The identity filter (PPO without a safety layer): ``u`` saturated to the actuator box,
-    with the same :class:`SafetyInfo` fields (nothing infeasible, no slack)."""
+    with the same :class:`SafetyInfo` fields (nothing infeasible, no slack). A non-finite
+    ``u`` executes ``a_min`` and sets ``info.invalid``, as the layer does."""
     del theta_cbf, f_hat, method, slack_weight
     u = jnp.asarray(u, jnp.result_type(state.s.dtype, jnp.float32)).reshape(())
+    invalid = ~jnp.isfinite(u)
+    u = jnp.where(invalid, params.a_min, u)
     u_exec = jnp.clip(u, params.a_min, params.a_max)
     nf = params.n - 1 - params.cav
     h_cav, h_f = cbf.cbf_values(state.s, state.v, params.cav, params.tau)
@@ -238,6 +253,7 @@ def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None, slack_weigh
         infeasible=jnp.bool_(False),
         converged=jnp.bool_(True),
         iterations=jnp.int32(0),
+        invalid=invalid,
     )
     return u_exec, info
 

@@ -21,7 +21,7 @@ def test_single_env_passes_gymnasiums_checker_and_renders():
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
     assert frame.std() > 0  # something is drawn
-    with pytest.raises(ValueError, match="one acceleration"):
+    with pytest.raises(ValueError, match=r"acceleration\(s\) of shape"):
         env.step(np.zeros(2, np.float32))
     with pytest.raises(ValueError, match="render_mode"):
         PlatoonEnv(render_mode="human")
@@ -72,7 +72,7 @@ def test_vector_env_resets_finished_platoons_in_the_same_step():
     assert trunc.all() and not term.any()  # the time limit ends every episode at step 400
     assert not np.allclose(info["final_obs"], obs)  # obs is the fresh start, not the end
     assert (np.asarray(vec.state.t) == 0).all()
-    with pytest.raises(ValueError, match="one acceleration per platoon"):
+    with pytest.raises(ValueError, match=r"acceleration\(s\) of shape"):
         vec.step(np.zeros(2, np.float32))
 
 
@@ -100,3 +100,31 @@ def test_safety_filter_wrapper_keeps_a_reckless_agent_safe():
     assert not collided and min(h) >= -1e-4, min(h)
     with pytest.raises(TypeError, match="PlatoonEnv"):
         SafetyFilter(gym.make("CartPole-v1"))
+
+
+@pytest.mark.parametrize(
+    "action, problem",
+    [
+        (np.array([np.nan], np.float32), "finite"),
+        (np.array([np.inf], np.float32), "finite"),
+        (np.array(["1.0"]), "real numbers"),
+        (np.array([True]), "real numbers"),
+        (np.array([1.0 + 0j]), "real numbers"),
+        (np.zeros((1, 2), np.float32), "of shape"),
+    ],
+)
+def test_bad_actions_are_refused_with_the_problem_named(action, problem):
+    """Every adapter refuses a bad action at the Python boundary with a ValueError that
+    names it, and the platoon's state is left as it was."""
+    single, filtered = PlatoonEnv(), SafetyFilter(PlatoonEnv())
+    vec = PlatoonVectorEnv(2)
+    for env, bad in ((single, action), (filtered, action), (vec, np.repeat(action, 2, 0))):
+        env.reset(seed=0)
+        before = np.asarray(env.unwrapped.state.s if env is not vec else vec.state.s).copy()
+        with pytest.raises(ValueError, match=problem):
+            env.step(bad)
+        after = env.unwrapped.state.s if env is not vec else vec.state.s
+        np.testing.assert_array_equal(np.asarray(after), before)
+    # good ones of every accepted shape still step
+    for a in (np.float32(1.0), np.array([1.0]), np.array([[1.0]]), np.array([1], np.int32)):
+        single.step(a)
