@@ -1,4 +1,4 @@
-"""Command line: ``python -m jaxplatoon train|sweep|evaluate|si-eval|reproduce ...``.
+"""Command line: ``python -m jaxplatoon train|sweep|evaluate|falsify|si-eval|reproduce ...``.
 
 The subcommands are the rows of :data:`COMMANDS` (each its options and its handler); the
 training options are generated from :class:`~jaxplatoon.ppo.config.TrainConfig`'s fields
@@ -406,6 +406,88 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _falsify_args(f) -> None:
+    from jaxplatoon.falsify import SEARCHERS
+
+    f.add_argument("--run-dir", help="a run directory (its newest checkpoint is falsified)")
+    f.add_argument(
+        "--controller", help=f"a built-in controller ({', '.join(BUILTIN)}), when no "
+        "--run-dir is given",
+    )  # fmt: skip
+    f.add_argument(
+        "--layer", choices=("oracle", "nominal"), help="put the built-in controller behind "
+        "the safety layer with this HDV estimate",
+    )  # fmt: skip
+    f.add_argument("--out", help="output folder (default: the run directory, or "
+                   "runs/falsify_<controller>)")  # fmt: skip
+    f.add_argument("--budget", type=int, default=2048, help="episodes per objective and "
+                   "searcher (default 2048)")  # fmt: skip
+    f.add_argument("--min-norm-budget", type=int, default=256, help="episodes per ball of "
+                   "the minimum-norm search (default 256)")  # fmt: skip
+    f.add_argument("--searchers", nargs="+", choices=SEARCHERS, default=SEARCHERS)
+    f.add_argument("--steps", type=int, help="episode length (default: the platoon's, 400)")
+    f.add_argument("--seed", type=int, default=0)
+
+
+def _falsify(args) -> int:
+    import jax
+
+    from jaxplatoon import env, falsify
+    from jaxplatoon.config import PlatoonConfig
+    from jaxplatoon.controllers import CONTROLLERS
+
+    if (args.run_dir is None) == (args.controller is None):
+        return _error("give one of --run-dir or --controller")
+    for name in ("budget", "min_norm_budget", "steps"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            return _error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.run_dir is not None:
+        from jaxplatoon.ppo.checkpoint import load_run
+        from jaxplatoon.ppo.train import trained_policy
+
+        if args.layer is not None:
+            return _error("--layer applies to a built-in --controller (a run has its own)")
+        cfg, runner = load_run(args.run_dir, report=lambda s: print(s, file=sys.stderr))
+        policy, platoon = trained_policy(runner, cfg), cfg.platoon
+        title, out = CONTROLLERS[cfg.controller].label, Path(args.out or args.run_dir)
+    else:
+        if args.controller not in BUILTIN:
+            return _error(f"unknown controller {args.controller!r}; built-in: {sorted(BUILTIN)}")
+        policy, platoon = args.controller, PlatoonConfig()
+        title = CONTROLLERS[args.controller].label
+        if args.layer is not None:
+            policy = _layered(args.controller, args.layer, platoon)
+            title += f" behind the safety layer ({args.layer} estimate)"
+        out = Path(args.out or f"runs/falsify_{args.controller}")
+    params = env.make_params(platoon.replace(heterogeneous=False))
+    prob = falsify.problem(policy, params, platoon, steps=args.steps)
+    print(f"falsifying {title}: {args.budget} episodes per objective and searcher "
+          f"({', '.join(args.searchers)}); output {out}", flush=True)  # fmt: skip
+    result, traces = falsify.falsify(
+        prob,
+        jax.random.key(args.seed),
+        budget=args.budget,
+        searchers=tuple(args.searchers),
+        min_norm_budget=args.min_norm_budget,
+        report=_say,
+    )
+    result["controller"] = title
+    falsify.write(result, traces, out, title)
+    print((out / "falsify.md").read_text())
+    return 0
+
+
+def _layered(controller: str, estimate: str, platoon):
+    from jaxplatoon import si
+    from jaxplatoon.safety import safe_policy
+
+    if estimate == "oracle":
+        return safe_policy(controller)
+    est = si.make("nominal", platoon)
+    return safe_policy(controller, estimator=est, si_state=est.init(None))
+
+
 # ---- the table of subcommands -------------------------------------------------------------
 
 
@@ -436,6 +518,15 @@ COMMANDS = {
     ),
     "evaluate": Command(
         _evaluate_args, _evaluate, "evaluate a trained run or a built-in controller"
+    ),
+    "falsify": Command(
+        _falsify_args, _falsify, "search for the worst case of a trained or built-in controller",
+        "Search the disturbances (piecewise-constant acceleration overrides of the HDVs and "
+        "the head, initial perturbations, drivers) for the worst case of each safety "
+        "objective (the CAV's CBF h_c, the CAV's and each follower's spacing) with gradient "
+        "descent through the simulator, an evolution strategy and random search on the "
+        "same budget, and for the smallest override of each vehicle that causes a "
+        "collision. Writes falsify.json, falsify.md and falsify_worst_case.png to --out.",
     ),
     "si-eval": Command(
         _si_eval_args, _si_eval, "acceleration-prediction MSE of learned SI and RLS"

@@ -5,6 +5,10 @@ first ``t_active`` seconds, with 0 for the next ``t_hold`` seconds, and then let
 recover: an HDV returns to its car-following model, the head accelerates (or brakes) at
 ``|accel|`` back to v* and cruises there. ``vehicle = -1`` means no disturbance. All fields
 are arrays, so a grid of disturbances is one vmapped call.
+
+A :class:`Profile` is the falsifier's disturbance (:mod:`jaxplatoon.falsify`): any set of
+vehicles overridden at once, each by a piecewise-constant profile. Either kind is the
+``disturbance`` of :class:`~jaxplatoon.env.EnvParams`; :func:`override` reads both.
 """
 
 from __future__ import annotations
@@ -84,11 +88,42 @@ def grid_cell(vehicle, magnitude, duration, sign, dt=0.1) -> Disturbance:
     )
 
 
-def override(d: Disturbance, t: jax.Array, v_head: jax.Array, v_star, dt, n: int):
-    """Override at step ``t``: a mask of shape (n,) and the override accelerations (n,).
+@struct.dataclass
+class Profile:
+    """Piecewise-constant acceleration overrides of several vehicles at once.
+
+    Vehicle ``i`` with ``vehicles[i]`` does ``values[i, k]`` (m/s^2, as given: unclipped)
+    during steps ``k * segment_steps .. (k + 1) * segment_steps - 1`` of the window of
+    ``K * segment_steps`` steps (``values`` is (n, K)). After the window an HDV returns to
+    its car-following model and the head to v* at ``max_k |values[0, k]|`` (its profile's
+    L-infinity norm, the :class:`Disturbance` rule), then cruises there.
+    """
+
+    vehicles: jax.Array  # (n,) bool, which vehicles are overridden
+    values: jax.Array  # (n, K) m/s^2
+    segment_steps: int = struct.field(pytree_node=False, default=10)
+
+
+def _profile_override(d: Profile, t, v_head, v_star, dt, n: int):
+    K = d.values.shape[-1]
+    k = t // d.segment_steps
+    in_window = k < K
+    value = d.values[:, jnp.minimum(k, K - 1)]
+    rate = jnp.max(jnp.abs(d.values[0]))
+    recover_head = jnp.clip((v_star - v_head) / dt, -rate, rate)
+    value = jnp.where(in_window, value, value.at[0].set(recover_head))
+    mask = d.vehicles & (in_window | (jnp.arange(n) == 0))
+    return mask, jnp.where(mask, value, 0.0)
+
+
+def override(d, t: jax.Array, v_head: jax.Array, v_star, dt, n: int):
+    """Override at step ``t``: a mask of shape (n,) and the override accelerations (n,),
+    of a :class:`Disturbance` or a :class:`Profile`.
 
     Phase lengths are rounded to whole steps, so ``t_active = 2.5`` s is exactly 25 steps.
     """
+    if isinstance(d, Profile):
+        return _profile_override(d, t, v_head, v_star, dt, n)
     k_active = jnp.round(d.t_active / dt)
     k_hold = jnp.round(d.t_active / dt + d.t_hold / dt)
     on = jnp.arange(n) == d.vehicle

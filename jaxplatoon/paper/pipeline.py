@@ -7,8 +7,9 @@ Stages, each timed:
    killed reproduction resumes, and a complete run under ``results/runs/`` is reused.
 2. **analyses** (:mod:`jaxplatoon.analysis`): case studies (S1: HDV 1 / the head brakes;
    S2: HDV 3 / HDV 4 surges), the S1 and S2 safety regions over every seed, training curves,
-   SI against RLS over seeds, and episode statistics on the training scenario with the
-   paper's, heterogeneous and IDM drivers.
+   SI against RLS over seeds, episode statistics on the training scenario with the
+   paper's, heterogeneous and IDM drivers, and the worst case: the minimum-norm override
+   of each vehicle that causes a collision (:mod:`jaxplatoon.falsify`), per seed.
 3. **report**: :func:`write_report` turns ``metrics.json`` into one row per claim of the
    paper; it refuses to write a partial table.
 
@@ -30,6 +31,7 @@ import numpy as np
 from jaxplatoon import analysis, env
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
+from jaxplatoon.falsify import MIN_NORM_WINDOW_S
 from jaxplatoon.io import atomic_write_text, machine
 from jaxplatoon.paper import ablation
 from jaxplatoon.paper.claims import TRAINED
@@ -63,6 +65,10 @@ class ReproduceConfig:
     si_steps: int = 4000
     si_platoons: int = 32
     ablation: tuple = ablation.VARIANTS  # the coupling ablation's variants (() skips it)
+    # the worst case (jaxplatoon.falsify.min_norm): radii per round, rounds, episodes per ball
+    falsify_radii: int = 8
+    falsify_rounds: int = 2
+    falsify_budget: int = 64
     smoke: bool = False
 
 
@@ -86,6 +92,9 @@ SMOKE = ReproduceConfig(
     si_steps=30,
     si_platoons=2,
     ablation=ablation.SMOKE_VARIANTS,
+    falsify_radii=2,
+    falsify_rounds=1,
+    falsify_budget=2,
     smoke=True,
 )
 
@@ -189,6 +198,45 @@ def _regions(policies, rc: ReproduceConfig) -> dict:
 
         safe = np.asarray(_per_seed(regions, runner, cfg))  # (seeds, region, M, D)
         out[name] = {r: safe[:, i] for i, r in enumerate(REGIONS)}
+    return out
+
+
+def _worst_case(policies, rc: ReproduceConfig, report) -> dict:
+    """Per controller, disturbed vehicle and norm, the smallest override found that makes
+    the CAV or a follower collide (:func:`jaxplatoon.falsify.min_norm`, overrides over the
+    safety regions' longest window), per seed: every seed of a controller searched at once
+    (its policy parameters are the search's data)."""
+    from jaxplatoon import falsify
+
+    base = env.make_params()
+    space = falsify.SearchSpace(window_s=falsify.MIN_NORM_WINDOW_S)
+    out = {}
+    for name, (runner, cfg) in policies.items():
+        if cfg is None:
+            prob = falsify.problem("car_following", base, space=space, steps=rc.region_steps)
+        else:
+            prob = falsify.problem(
+                lambda parts, cfg=cfg: trained_policy(parts, cfg), base, space=space,
+                steps=rc.region_steps, args=PolicyParts(runner.agent, runner.si_state),
+                members=jax.tree.leaves(runner.agent)[0].shape[0],
+            )  # fmt: skip
+        t0 = time.perf_counter()
+        found = falsify.min_norm(
+            prob,
+            jax.random.key(17),
+            radii=rc.falsify_radii,
+            rounds=rc.falsify_rounds,
+            budget=rc.falsify_budget,
+        )
+        found = [found] if cfg is None else found  # one entry per seed
+        out[name] = {
+            falsify.vehicle_name(v): {
+                nm: [None if f[v][nm] is None else round(f[v][nm].norm, 4) for f in found]
+                for nm in falsify.NORMS
+            }
+            for v in prob.lay.vehicles
+        }
+        report(f"  worst case, {name}: {len(found)} seed(s), {time.perf_counter() - t0:.0f} s")
     return out
 
 
@@ -381,6 +429,7 @@ def _analyses_stage(trained: dict, rc: ReproduceConfig, report) -> dict:
         "statistics": _statistics(policies, rc),
         "si": _si_comparison(rc),
         "curves": _curves(trained, env.make_params().episode_steps),
+        "worst_case": _worst_case(policies, rc, report),
     }
 
 
@@ -403,6 +452,13 @@ def _metrics(trained: dict, results: dict, rc: ReproduceConfig, figures: list) -
         "cases": _case_summary(results["cases"]),
         "regions": _region_metrics(results["regions"], rc.durations),
         "statistics": results["statistics"],
+        "worst_case": {
+            "window_s": MIN_NORM_WINDOW_S,
+            "radii": rc.falsify_radii,
+            "rounds": rc.falsify_rounds,
+            "budget_per_ball": rc.falsify_budget,
+            "by_controller": results["worst_case"],
+        },
         "figures": [f"figures/{n}" for n in figures],
     }
 

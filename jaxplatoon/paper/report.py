@@ -104,6 +104,71 @@ def _shortfall(doc: dict) -> list[str]:
     ]
 
 
+def _region_onset(safe_duration_s, magnitudes, longest: float) -> float | None:
+    """The smallest magnitude of a safety region with an unsafe cell (None: all safe)."""
+    for m, d in zip(magnitudes, safe_duration_s, strict=True):
+        if d < longest:
+            return float(m)
+    return None
+
+
+def _found(values) -> str:
+    """Norms over seeds (None where no collision was found): mean ± interval of the seeds
+    that collide, and how many did."""
+    hit = [v for v in values if v is not None]
+    if not hit:
+        return f"none (0/{len(values)})"
+    return f"{fmt_ci(hit)} ({len(hit)}/{len(values)})"
+
+
+def worst_case_section(metrics: dict) -> list[str]:
+    """The report's worst-case section (empty when the metrics have none): the minimum-norm
+    override per disturbed vehicle beside the paper's safety regions."""
+    wc = metrics.get("worst_case")
+    if wc is None:
+        return []
+    by = wc["by_controller"]
+    vehicles = list(next(iter(by.values())))
+    mags, durs = metrics["config"]["magnitudes"], metrics["config"]["durations"]
+    longest = max(durs)
+    rows = []
+    for name, per in by.items():
+        row = {"controller": name}
+        for v in vehicles:
+            row[f"{v} L-inf"] = _found(per[v]["linf"])
+        for v in vehicles:
+            row[f"{v} L2"] = _found(per[v]["l2"])
+        regions = metrics["regions"].get(name, {})
+        for region, label in (("S1", "S1 region onset"), ("S2", "S2 region onset")):
+            if region in regions:
+                onsets = [
+                    _region_onset(d, mags, longest) for d in regions[region]["safe_duration_s"]
+                ]
+                row[label] = _found(onsets)
+        rows.append(row)
+    columns = ["controller", *(f"{v} L-inf" for v in vehicles), "S1 region onset",
+               "S2 region onset", *(f"{v} L2" for v in vehicles)]  # fmt: skip
+    return [
+        "## Worst case (beyond the paper)",
+        "",
+        "The smallest acceleration override of one vehicle that the falsifier "
+        "(`jaxplatoon.falsify.min_norm`, gradient descent through the simulator and the "
+        "layer) found to make the CAV or a follower collide: a piecewise-constant profile "
+        f"in 1-s segments lasting {wc['window_s']:g} s (the safety regions' longest "
+        "window), after which the driver follows its model, from equilibrium with nominal "
+        f"drivers; {wc['rounds']} rounds of {wc['radii']} radii, {wc['budget_per_ball']} "
+        "episodes per ball, every seed. L-infinity in m/s^2 (the largest |a| of the "
+        "profile), L2 = sqrt(sum a^2 dt) in m/s^1.5. Mean ± 95 % interval over the seeds "
+        "where a collision was found (how many of all). A smaller value means a weaker "
+        "disturbance suffices; what is found is an upper bound on the true minimum. "
+        "Beside it, the paper's safety regions (HDV 1 braking, HDV 3 surging): the "
+        "smallest grid magnitude with an unsafe cell.",
+        "",
+        markdown_table(columns, rows),
+        "",
+    ]
+
+
 def _reward_name(reward: dict) -> str:
     from jaxplatoon.config import REWARD_PRESETS, config_to_dict
 
@@ -144,6 +209,7 @@ def write_report(metrics: dict, out) -> str:
         markdown_table(["claim", "paper", "ours", "holds", "note"], rows),
         "",
         *ablation_section(metrics),
+        *worst_case_section(metrics),
         "## Figures",
         "",
         *[f"- `{name}`" for name in metrics.get("figures", [])],

@@ -108,6 +108,13 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
     for name, row in abl["variants"].items():
         assert name in report and len(row["return"]) == reproduce.SMOKE.seeds
         assert set(row["verdict"]) == {*ablation.SAFETY, "return", "correction"}
+    # the worst case: every controller, vehicle and norm, one entry per seed
+    wc = metrics["worst_case"]["by_controller"]
+    assert set(wc) == {"car_following", *claims.TRAINED} and "## Worst case" in report
+    for name, per in wc.items():
+        assert set(per) == {"head", "HDV 1", "HDV 3", "HDV 4"}
+        seeds = 1 if name == "car_following" else reproduce.SMOKE.seeds
+        assert all(len(per[v][nm]) == seeds for v in per for nm in ("linf", "l2"))
     assert any("update 6/6" in line for line in log)
     # a second run reuses each complete training run: restored, not retrained
     log.clear()
