@@ -102,7 +102,9 @@ def main() -> None:
                 "infeasible_steps": r["infeasible"],
                 "infeasible_leader_beyond_a_min": r["infeasible_leader_beyond_a_min"],
                 "episodes_with_infeasible": r["episodes_with_infeasible"],
+                "episodes_colliding": r["collided"],
                 "min_h_cav": r["min_h_cav"],
+                "min_h_cav_after_collisions": r["min_h_cav_after_collisions"],
                 "min_h_cav_checked": r["min_h_cav_checked"],
             }
         )
@@ -114,15 +116,19 @@ def main() -> None:
         "a feasible QP and h_c >= -1e-4 m before, h_c < -1e-4 m after. infeasible_steps: "
         "QPs with no action in [a_min, a_max] meeting the hard rows (the layer brakes at "
         "a_min); infeasible_leader_beyond_a_min: of those, steps where the preceding "
-        "vehicle brakes harder than a_min (an override down to -6 m/s^2). min_h_cav: over "
-        "every step, infeasible ones included; min_h_cav_checked: after checked steps. The "
+        "vehicle brakes harder than a_min (an override down to -6 m/s^2). episodes_colliding: "
+        "episodes where some spacing reaches 0. min_h_cav: up to the first collision, "
+        "infeasible steps included (the adversary's objective); min_h_cav_after_collisions: "
+        "over every step, the episode running on through collisions (every step is "
+        "checked); min_h_cav_checked: after checked steps. The "
         "throughput rows run the same generations on 1 device and split over every device; "
         "steady_episodes_per_s leaves out the first generation (it compiles)."
     )
     cols = ["run", "estimate", "episodes", "episodes_per_s", "steady_episodes_per_s", "wall_s",
             "first_generation_s",
             "checked_steps", "violations", "infeasible_steps", "infeasible_leader_beyond_a_min",
-            "episodes_with_infeasible", "min_h_cav", "min_h_cav_checked"]  # fmt: skip
+            "episodes_with_infeasible", "episodes_colliding", "min_h_cav",
+            "min_h_cav_after_collisions", "min_h_cav_checked"]  # fmt: skip
     save("guarantee", meta, rows, cols, notes)
 
 

@@ -11,7 +11,8 @@ many searches vmapped into one program:
   :class:`~jaxplatoon.config.PlatoonConfig`. Optionally the CAV's own command ``u_rl``
   (:func:`guarantee`'s adversary, the command the safety layer then filters).
 - **Objectives** (minimised): the CAV's ``h_c = s_c - tau v_c`` (the hard guarantee), the
-  CAV's spacing and each follower's spacing, each its minimum over the episode.
+  CAV's spacing and each follower's spacing, each its minimum over the episode up to its
+  first collision (:func:`series`).
 - **Minimum-norm collisions** (:func:`min_norm`): per disturbed vehicle, the smallest
   override profile found (L-infinity norm in m/s^2, L2 norm ``sqrt(sum_k a_k^2 segment_s)``
   in m/s^1.5) that makes a spacing of the CAV or a follower reach 0, everything else
@@ -265,14 +266,23 @@ def decode(lay: Layout, z, t: Task, params: env_lib.EnvParams, platoon: PlatoonC
 
 
 def series(traj, params) -> tuple[jax.Array, jax.Array]:
-    """Per step after the first: ``h_c`` (T,) and every spacing (T, n) (entry 0 unused)."""
+    """Per step after the first, up to the first collision: ``h_c`` (T,) and every spacing
+    (T, n) (entry 0 unused), +inf after the state where some spacing first reached 0.
+
+    The episode ends at a collision, as in :func:`jaxplatoon.env.step`: what the
+    simulator does after it (vehicles passing through each other) is no disturbance's
+    worst case, so the objectives ignore it."""
     s, v = traj.s[1:], traj.v[1:]
-    return s[:, params.cav] - params.tau * v[:, params.cav], s
+    hit = jnp.any(s[:, 1:] <= 0.0, axis=-1)
+    after = jnp.cumsum(hit) - hit > 0  # a collision at an earlier step
+    h = jnp.where(after, jnp.inf, s[:, params.cav] - params.tau * v[:, params.cav])
+    return h, jnp.where(after[:, None], jnp.inf, s)
 
 
 def objective(h, s, t: Task, soft: float | None = None):
-    """The task's objective: min over steps of h_c, or of the target spacings; with
-    ``soft`` a smooth minimum of temperature ``soft`` (m) for gradients."""
+    """The task's objective: min over steps of h_c, or of the target spacings (of
+    :func:`series`: up to the first collision); with ``soft`` a smooth minimum of
+    temperature ``soft`` (m) for gradients."""
     x = jnp.where(t.use_h, h[:, None], jnp.where(t.targets, s, jnp.inf))
     if soft is None:
         return jnp.min(x)
@@ -715,12 +725,15 @@ def _episode_stats(traj, p, tol):
     leader_beyond = infeasible & (traj.a[:, c - 1] < p.a_min)
     first = jnp.argmax(infeasible)
     bad = jnp.argmax(violated)
+    h_alive, _ = series(traj, p)
     return {
         "checked": jnp.sum(checked),
         "violations": jnp.sum(violated),
         "infeasible": jnp.sum(infeasible),
         "infeasible_leader_beyond_a_min": jnp.sum(leader_beyond),
-        "min_h": jnp.min(h[1:]),
+        "collided": jnp.any(traj.s[1:, 1:] <= 0.0),
+        "min_h": jnp.min(h_alive),  # the adversary's objective: up to the first collision
+        "min_h_all": jnp.min(h[1:]),
         "min_h_checked": jnp.min(jnp.where(checked, h[1:], jnp.inf)),
         "first_infeasible": jnp.where(jnp.any(infeasible), first, -1),
         "infeasible_state": (traj.s[first], traj.v[first], traj.a[first]),
@@ -790,10 +803,15 @@ def guarantee(
     the command. Every step is checked: a step is *checked* when its QP is feasible and
     ``h_c >= -H_TOL`` before it (1e-4 m), and a *violation* when ``h_c < -H_TOL`` after it.
 
+    Every step is checked, those after a collision too (the episode runs on: the layer's
+    algebra holds on any state). The adversary ranks episodes by their minimum ``h_c`` up
+    to the first collision (:func:`series`).
+
     Returns counts (episodes, steps, checked steps, violations, infeasible steps and how
-    many of them follow a leader braking beyond a_min), the worst ``h_c`` overall and after
-    checked steps, the episodes per second, and up to ``keep`` infeasible (and every
-    violating) episodes' first such step with its state ``s``, ``v`` and accelerations.
+    many of them follow a leader braking beyond a_min, episodes that collide), the worst
+    ``h_c`` up to the first collision, over every step, and after checked steps, the
+    episodes per second, and up to ``keep`` infeasible (and every violating) episodes'
+    first such step with its state ``s``, ``v`` and accelerations.
 
     ``split`` (default: where there are several devices and they divide ``batch``) splits
     each generation's episodes over every device.
@@ -811,9 +829,9 @@ def guarantee(
     D = prob.lay.lo.size
     t_h = objectives(prob)["h_cav"]
     totals = dict.fromkeys(
-        ("checked", "violations", "infeasible", "infeasible_leader_beyond_a_min"), 0
+        ("checked", "violations", "infeasible", "infeasible_leader_beyond_a_min", "collided"), 0
     )
-    min_h, min_h_checked = np.inf, np.inf
+    min_h, min_h_all, min_h_checked = np.inf, np.inf, np.inf
     infeasible_records, violation_records = [], []
     done, g, t_start, compile_s = 0, 0, time.perf_counter(), None
     episodes_with_infeasible = 0
@@ -830,6 +848,7 @@ def guarantee(
         for name in totals:
             totals[name] += int(np.sum(stats[name]))
         min_h = min(min_h, float(np.min(stats["min_h"])))
+        min_h_all = min(min_h_all, float(np.min(stats["min_h_all"])))
         min_h_checked = min(min_h_checked, float(np.min(stats["min_h_checked"])))
         with_inf = np.flatnonzero(stats["first_infeasible"] >= 0)
         episodes_with_infeasible += with_inf.size
@@ -870,6 +889,7 @@ def guarantee(
         **totals,
         "episodes_with_infeasible": episodes_with_infeasible,
         "min_h_cav": min_h,
+        "min_h_cav_after_collisions": min_h_all,
         "min_h_cav_checked": min_h_checked,
         "seconds": wall,
         "first_generation_seconds": compile_s,
@@ -1105,7 +1125,9 @@ def markdown(result: dict, title: str) -> str:
         "",
         "## Worst case per objective (minimum over the episode, m)",
         "",
-        "Each cell: the lowest value found (the share of restarts that reached <= 0).",
+        "Each cell: the lowest value found (the share of restarts that reached <= 0). The "
+        "episode ends at its first collision, so a spacing below 0 is how deep that "
+        "collision goes in one step (dt times the closing speed).",
         "",
         markdown_table(["objective", *searchers, "best"], rows),
         "",

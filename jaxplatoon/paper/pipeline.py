@@ -68,7 +68,7 @@ class ReproduceConfig:
     # the worst case (jaxplatoon.falsify.min_norm): radii per round, rounds, episodes per ball
     falsify_radii: int = 8
     falsify_rounds: int = 2
-    falsify_budget: int = 64
+    falsify_budget: int = 128
     smoke: bool = False
 
 
