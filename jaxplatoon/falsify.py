@@ -206,7 +206,9 @@ def norms_of(lay: Layout, z, t: Task, segment_s) -> tuple[jax.Array, jax.Array]:
 
 
 def project(lay: Layout, z, t: Task, segment_s):
-    """``z`` clipped to the box, its overrides into the task's ball, unused parts nominal."""
+    """``z`` clipped to the box, its overrides into the task's ball, the initial
+    perturbations zero where the task leaves them out (its drivers are then nominal:
+    :func:`decode` ignores them)."""
     z = jnp.clip(z, lay.lo, lay.hi)
     acc = overrides(lay, z, t)
     acc = jnp.where(t.norm == 0, jnp.clip(acc, -t.radius, t.radius), acc)
@@ -220,13 +222,10 @@ def project(lay: Layout, z, t: Task, segment_s):
         if name in lay.parts:
             a, b = lay.parts[name]
             z = z.at[a:b].set(jnp.where(t.perturb, z[a:b], 0.0))
-    if "drivers" in lay.parts:
-        a, b = lay.parts["drivers"]
-        z = z.at[a:b].set(jnp.where(t.perturb, z[a:b], jnp.nan))  # NaN: the nominal driver
     return z
 
 
-def _nominal_fraction(lay, platoon):
+def _nominal_fraction(platoon):
     """Where each nominal OVM parameter lies in its heterogeneous range, (3,)."""
     o, r = platoon.ovm, platoon.heterogeneity
     out = []
@@ -251,8 +250,8 @@ def decode(lay: Layout, z, t: Task, params: env_lib.EnvParams, platoon: PlatoonC
         state = state.replace(v=jnp.maximum(state.v + jnp.where(t.perturb, dv, 0.0), 0.0))
     frac = _part(lay, z, "drivers")
     if frac is not None:
-        frac = jnp.where(t.perturb & ~jnp.isnan(frac), frac, 0.0).reshape(3, n - 2)
-        frac = jnp.where(t.perturb, frac, jnp.asarray(_nominal_fraction(lay, platoon))[:, None])
+        nominal = jnp.asarray(_nominal_fraction(platoon))[:, None]
+        frac = jnp.where(t.perturb, frac.reshape(3, n - 2), nominal)
         hdv = jnp.asarray([i for i in range(1, n) if i != c])
         r = platoon.heterogeneity
         cf = params.cf
@@ -349,7 +348,6 @@ class Problem:
 
     def to_y(self, z):
         lay = self.lay
-        z = jnp.where(jnp.isnan(z), 0.5 * (lay.lo + lay.hi), z)
         return (z - lay.lo) / (lay.hi - lay.lo)
 
     def sample(self, key, t: Task):
