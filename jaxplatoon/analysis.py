@@ -163,4 +163,8 @@ def fmt_ci(values, digits: int = 3) -> str:
     m, h = mean_ci(np.asarray(values, np.float64))
     if np.ndim(m):
         raise ValueError("expected one value per seed")
-    return f"{m:.{digits}g}" if np.isnan(h) else f"{m:.{digits}g} ± {h:.2g}"
+    if np.isnan(h):
+        return f"{m:.{digits}g}"
+    if h <= 1e-9 * max(1.0, abs(m)):  # equal seeds: the round-off of their spread, not data
+        h = 0.0
+    return f"{m:.{digits}g} ± {h:.2g}"

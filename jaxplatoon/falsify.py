@@ -581,6 +581,8 @@ def worst_case(prob: Problem, key, budget: int = 2048, searchers=SEARCHERS, repo
     objective and searcher (one vmapped program per searcher). Returns ``{objective:
     {searcher: {"value", "episode_share", "restart_share", "seconds", "y"}}}`` (seconds
     include compilation on a first call; the same for every objective of a searcher)."""
+    if prob.members is not None:
+        raise ValueError("worst_case searches one controller; give a problem without members")
     names = list(objectives(prob))
     tasks = stack(list(objectives(prob).values()))
     out = {name: {} for name in names}
@@ -939,13 +941,18 @@ def describe_point(prob: Problem, y, t: Task) -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _jitted_episode(prob: Problem):
+    return jax.jit(prob.episode)
+
+
 def trace(prob: Problem, y, t: Task) -> dict:
     """The rollout of a point as the time series the trace figure draws."""
     from jaxplatoon.analysis import collision_step
     from jaxplatoon.cbf import cbf_values
 
     z = prob.to_z(jnp.asarray(y), t)
-    traj, p = jax.jit(prob.episode)(z, t)
+    traj, p = _jitted_episode(prob)(z, t)
     h_c, h_f = jax.vmap(lambda s, v: cbf_values(s, v, p.cav, p.tau))(traj.s, traj.v)
     u_safe = traj.extras.get("u_safe", jnp.zeros_like(traj.u))
     return {
