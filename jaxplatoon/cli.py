@@ -1,4 +1,5 @@
-"""Command line: ``python -m jaxplatoon train|sweep|evaluate|falsify|si-eval|reproduce ...``.
+"""Command line: ``python -m jaxplatoon train|sweep|evaluate|falsify|compare|si-eval|reproduce
+...``.
 
 The subcommands are the rows of :data:`COMMANDS` (each its options and its handler); the
 training options are generated from :class:`~jaxplatoon.ppo.config.TrainConfig`'s fields
@@ -478,6 +479,19 @@ def _falsify(args) -> int:
     return 0
 
 
+def _compare_args(c) -> None:
+    c.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run or sweep directories")
+    c.add_argument("--out", default="runs/compare", help="output folder (default runs/compare)")
+
+
+def _compare(args) -> int:
+    from jaxplatoon.compare import compare
+
+    compare(args.run_dirs, args.out)
+    print((Path(args.out) / "compare.md").read_text())
+    return 0
+
+
 def _layered(controller: str, estimate: str, platoon):
     from jaxplatoon import si
     from jaxplatoon.safety import safe_policy
@@ -527,6 +541,12 @@ COMMANDS = {
         "descent through the simulator, an evolution strategy and random search on the "
         "same budget, and for the smallest override of each vehicle that causes a "
         "collision. Writes falsify.json, falsify.md and falsify_worst_case.png to --out.",
+    ),
+    "compare": Command(
+        _compare_args, _compare, "compare runs: curves overlaid, evaluations side by side",
+        "Overlay the training curves of two or more run or sweep directories (a sweep's "
+        "members as a mean with a 95 % band), and put their evaluations and the config "
+        "fields that differ side by side. Writes compare.png and compare.md to --out.",
     ),
     "si-eval": Command(
         _si_eval_args, _si_eval, "acceleration-prediction MSE of learned SI and RLS"
