@@ -34,8 +34,11 @@ def collision_step(traj: Trajectory) -> jax.Array:
     return jnp.where(jnp.any(hit), jnp.argmax(hit), -1)
 
 
-def case_study(policy, params: env_lib.EnvParams, key, steps: int | None = None) -> dict:
-    """One platoon's rollout as the time series the paper plots.
+def case_study(
+    policy, params: env_lib.EnvParams, key, steps: int | None = None, state=None
+) -> dict:
+    """One platoon's rollout (from ``state``, default a reset) as the time series the
+    paper plots.
 
     Returns arrays: ``t`` (T+1,) s; ``s``, ``v`` (T+1, n); ``a`` (T, n); ``u``, ``u_rl``,
     ``u_safe`` (T,) (``u_rl`` is what the policy asked for before the safety layer,
@@ -44,7 +47,7 @@ def case_study(policy, params: env_lib.EnvParams, key, steps: int | None = None)
     ``cav`` (), the CAV's index.
     """
     T = params.episode_steps if steps is None else int(steps)
-    traj = rollout(policy, key, params, T)
+    traj = rollout(policy, key, params, T, state)
     h_cav, h_f = jax.vmap(lambda s, v: cbf_values(s, v, params.cav, params.tau))(traj.s, traj.v)
     u_safe = traj.extras.get("u_safe", jnp.zeros_like(traj.u))
     return {

@@ -329,10 +329,14 @@ class Problem:
     def segment_s(self) -> float:
         return self.lay.segment_steps * float(self.params.dt)
 
+    def setup(self, z, t: Task):
+        """``(policy, params, initial state)`` of the point ``z`` under ``t``."""
+        p, state, command = decode(self.lay, z, t, self.params, self.platoon)
+        return self.policy_of(command, self.args), p, state
+
     def episode(self, z, t: Task):
         """The trajectory of the point ``z`` under ``t``."""
-        p, state, command = decode(self.lay, z, t, self.params, self.platoon)
-        policy = self.policy_of(command, self.args)
+        policy, p, state = self.setup(z, t)
         return rollout(policy, jax.random.key(0), p, self.steps, state), p
 
     def value(self, y, t: Task, soft=None):
@@ -478,20 +482,46 @@ def gradient_search(
     return Found(y, v, hits / (steps * restarts), jnp.mean(best_v <= 0), curve)
 
 
+ES_SIGMA_RATE = 0.3  # the ES's rank-mu learning rate of its per-coordinate step sizes
+
+
+def _es_weights(population: int) -> jax.Array:
+    """Recombination weights of the best quarter of ``population``, best first."""
+    mu = max(1, population // 4)
+    w = jnp.log(mu + 0.5) - jnp.log(jnp.arange(1, mu + 1))
+    return w / w.sum()
+
+
+def _es_sample(prob: Problem, t: Task, mean, sigma, key, population: int, place=None):
+    """``population`` points around ``mean`` (normalised), projected into the task's set;
+    ``place``, a sharding, splits them over devices."""
+    ys = jnp.clip(mean + sigma * jax.random.normal(key, (population, mean.shape[0])), 0.0, 1.0)
+    if place is not None:
+        ys = jax.lax.with_sharding_constraint(ys, place)
+    return jax.vmap(lambda y: prob.to_y(prob.to_z(y, t)))(ys)
+
+
+def _es_update(mean, sigma, ys, values, w):
+    """One ES step: the mean to the weighted recombination of the best, each step size
+    towards their spread; returns ``(mean, sigma, index of the best point)``."""
+    order = jnp.argsort(values)[: w.shape[0]]
+    elite = ys[order]
+    var = w @ (elite - mean) ** 2
+    sigma = jnp.sqrt((1 - ES_SIGMA_RATE) * sigma**2 + ES_SIGMA_RATE * var)
+    return w @ elite, jnp.maximum(sigma, 1e-3), order[0]
+
+
 def es_search(
     prob: Problem, key, t: Task, budget: int, population: int = 32, restarts: int = 1
 ) -> Found:
     """A separable evolution strategy: ``restarts`` independent runs of ``population``
     samples per generation, ``budget // (population * restarts)`` generations. Each
     generation keeps the best quarter, moves the mean to their weighted recombination and
-    adapts each coordinate's step size to their spread (rank-mu, learning rate 0.3)."""
+    adapts each coordinate's step size to their spread (rank-mu, :data:`ES_SIGMA_RATE`)."""
     gens = max(1, budget // (population * restarts))
-    mu = max(1, population // 4)
-    w = jnp.log(mu + 0.5) - jnp.log(jnp.arange(1, mu + 1))
-    w = w / w.sum()
+    w = _es_weights(population)
     D = prob.lay.lo.size
     value = jax.vmap(lambda y: prob.value(y, t))
-    c_sigma = 0.3
 
     def one(key):
         k0, k = jax.random.split(key)
@@ -499,20 +529,12 @@ def es_search(
 
         def body(carry, k):
             mean, sigma, best_y, best_v, hits = carry
-            eps = jax.random.normal(k, (population, D))
-            ys = jnp.clip(mean + sigma * eps, 0.0, 1.0)
-            ys = jax.vmap(lambda y: prob.to_y(prob.to_z(y, t)))(ys)
+            ys = _es_sample(prob, t, mean, sigma, k, population)
             vs = value(ys)
-            order = jnp.argsort(vs)[:mu]
-            elite = ys[order]
-            new_mean = w @ elite
-            var = w @ (elite - mean) ** 2
-            sigma = jnp.sqrt((1 - c_sigma) * sigma**2 + c_sigma * var)
-            sigma = jnp.maximum(sigma, 1e-3)
-            y, v = ys[order[0]], vs[order[0]]
-            better = v < best_v
-            best_y = jnp.where(better, y, best_y)
-            carry = (new_mean, sigma, best_y, jnp.minimum(v, best_v), hits + jnp.sum(vs <= 0))
+            new_mean, sigma, i = _es_update(mean, sigma, ys, vs, w)
+            better = vs[i] < best_v
+            best_y = jnp.where(better, ys[i], best_y)
+            carry = (new_mean, sigma, best_y, jnp.minimum(vs[i], best_v), hits + jnp.sum(vs <= 0))
             return carry, carry[3]
 
         init = (mean, jnp.full((D,), 0.3), mean, jnp.float32(jnp.inf), jnp.int32(0))
@@ -753,10 +775,7 @@ def _generation(prob: Problem, batch: int, tol: float, devices: int):
 
         mesh = Mesh(np.asarray(jax.devices()[:devices]), ("episodes",))
         place = NamedSharding(mesh, PartitionSpec("episodes"))
-    D = prob.lay.lo.size
-    mu = max(1, batch // 4)
-    w = jnp.log(mu + 0.5) - jnp.log(jnp.arange(1, mu + 1))
-    w = w / w.sum()
+    w = _es_weights(batch)
 
     def one(y):
         z = prob.to_z(y, t)
@@ -765,16 +784,10 @@ def _generation(prob: Problem, batch: int, tol: float, devices: int):
 
     @jax.jit
     def generation(mean, sigma, key):
-        ys = jnp.clip(mean + sigma * jax.random.normal(key, (batch, D)), 0.0, 1.0)
-        if place is not None:
-            ys = jax.lax.with_sharding_constraint(ys, place)
-        ys = jax.vmap(lambda y: prob.to_y(prob.to_z(y, t)))(ys)
+        ys = _es_sample(prob, t, mean, sigma, key, batch, place)
         stats = jax.vmap(one)(ys)
-        order = jnp.argsort(stats["min_h"])[:mu]
-        elite = ys[order]
-        var = w @ (elite - mean) ** 2
-        sigma = jnp.maximum(jnp.sqrt(0.7 * sigma**2 + 0.3 * var), 1e-3)
-        return w @ elite, sigma, stats
+        mean, sigma, _ = _es_update(mean, sigma, ys, stats["min_h"], w)
+        return mean, sigma, stats
 
     return generation
 
@@ -942,30 +955,21 @@ def describe_point(prob: Problem, y, t: Task) -> dict:
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_episode(prob: Problem):
-    return jax.jit(prob.episode)
+def _jitted_case_study(prob: Problem):
+    from jaxplatoon.analysis import case_study
+
+    def run(z, t):
+        policy, p, state = prob.setup(z, t)
+        return case_study(policy, p, jax.random.key(0), prob.steps, state)
+
+    return jax.jit(run)
 
 
 def trace(prob: Problem, y, t: Task) -> dict:
-    """The rollout of a point as the time series the trace figure draws."""
-    from jaxplatoon.analysis import collision_step
-    from jaxplatoon.cbf import cbf_values
-
+    """The rollout of a point as the time series the trace figure draws
+    (:func:`jaxplatoon.analysis.case_study`, from the point's initial state)."""
     z = prob.to_z(jnp.asarray(y), t)
-    traj, p = _jitted_episode(prob)(z, t)
-    h_c, h_f = jax.vmap(lambda s, v: cbf_values(s, v, p.cav, p.tau))(traj.s, traj.v)
-    u_safe = traj.extras.get("u_safe", jnp.zeros_like(traj.u))
-    return {
-        "t": np.arange(traj.s.shape[0]) * float(p.dt),
-        "s": np.asarray(traj.s),
-        "v": np.asarray(traj.v),
-        "a": np.asarray(traj.a),
-        "u_rl": np.asarray(traj.u - u_safe),
-        "h_cav": np.asarray(h_c),
-        "h_followers": np.asarray(h_f),
-        "collision_step": int(collision_step(traj)),
-        "cav": p.cav,
-    }
+    return jax.tree.map(np.asarray, _jitted_case_study(prob)(z, t))
 
 
 def _first_collision(tr: dict, targets) -> tuple[int | None, int]:
