@@ -109,6 +109,11 @@ def _add_config_options(parser) -> None:
         choices=tuple(REWARD_PRESETS),
         help="reward shaping: paper (spec section 3) or authors (their platoon_env.py)",
     )
+    parser.add_argument(
+        "--tensorboard", action=argparse.BooleanOptionalAction, default=True, help="write "
+        "TensorBoard event files beside metrics.jsonl (default where tensorboardX is "
+        "installed; view with tensorboard --logdir runs)",
+    )  # fmt: skip
 
 
 def _config(args) -> TrainConfig:
@@ -228,7 +233,9 @@ def _train(args) -> int:
     )
     return _launch(
         args, run_dir, "train", "eval.md", headline, _train_mesh(args, cfg),
-        lambda mesh, **io: train_run(cfg, run_dir, seed=args.seed, mesh=mesh, **io),
+        lambda mesh, **io: train_run(
+            cfg, run_dir, seed=args.seed, mesh=mesh, tensorboard=args.tensorboard, **io
+        ),
     )  # fmt: skip
 
 
@@ -297,7 +304,9 @@ def _sweep(args) -> int:
     return _launch(
         args, run_dir, "sweep", "summary.md", headline + " (the best member goes to best/)",
         member_mesh if args.shard else None,
-        lambda mesh, **io: sweep_run(sweep, run_dir, mesh=mesh, **io),
+        lambda mesh, **io: sweep_run(
+            sweep, run_dir, mesh=mesh, tensorboard=args.tensorboard, **io
+        ),
     )  # fmt: skip
 
 
@@ -517,7 +526,8 @@ COMMANDS = {
         _train_args, _train, "train a controller into a run directory",
         "Train a CAV controller with PPO (through the safety layer and with online SI where "
         "the controller has them). Options override the preset. The run directory receives "
-        "config.json, metrics.jsonl, checkpoints/<update>/, training_curve.png, eval.json, "
+        "config.json, metrics.jsonl (and the same rows as TensorBoard events), "
+        "checkpoints/<update>/, training_curve.png, eval.json, "
         "eval.md and status.json; an interrupted run resumes from its last checkpoint when "
         "started again with the same options.",
     ),
@@ -526,7 +536,8 @@ COMMANDS = {
         "Train every combination of the --grid values, each with --seeds seeds, as one "
         "jitted program (the other options are shared). The run directory receives "
         "sweep.json, members.json, metrics.jsonl (every metric a list over the members), "
-        "checkpoints/<update>/, summary.json and summary.md (members ranked by collisions, "
+        "members/<label>/ (each member's TensorBoard events), checkpoints/<update>/, "
+        "summary.json and summary.md (members ranked by collisions, "
         "then return), best/ (the best member as a run directory of its own) and "
         "status.json; an interrupted sweep resumes like train.",
     ),

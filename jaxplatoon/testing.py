@@ -174,3 +174,22 @@ def dense_qp_oracle(Q, q, G, h):
             x_best[better] = x[better]
             cond_best = np.where(better, cond, cond_best)
     return x_best, best, cond_best
+
+
+def event_scalars(run_dir) -> tuple[dict, dict]:
+    """``({tag: [(step, value), ...]}, hyperparameters)`` of the TensorBoard event files in
+    ``run_dir``, read by TensorBoard's own loader (every file of the folder, in order): an
+    oracle for :mod:`jaxplatoon.ppo.events` that shares none of its code."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    scalars = {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+    hparams = {}
+    for content in acc.PluginTagToContent("hparams").values():
+        data = plugin_data_pb2.HParamsPluginData.FromString(content)
+        if data.HasField("session_start_info"):
+            for k, v in data.session_start_info.hparams.items():
+                hparams[k] = getattr(v, v.WhichOneof("kind"))
+    return scalars, hparams

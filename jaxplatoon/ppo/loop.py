@@ -215,7 +215,10 @@ def _placed(job: Job, mesh):
     return abstract, abstract_on(abstract, shardings), lambda r: place(r, shardings)
 
 
-def run_loop(job: Job, run_dir, mesh=None, *, progress=None, report=print, stop_after_updates=None):
+def run_loop(
+    job: Job, run_dir, mesh=None, *, progress=None, report=print, stop_after_updates=None,
+    events=None,
+):  # fmt: skip
     """Train (or resume) ``job`` into ``run_dir``; returns ``(runner, rows, seconds)``,
     ``seconds`` the time spent in updates by this call.
 
@@ -226,6 +229,8 @@ def run_loop(job: Job, run_dir, mesh=None, *, progress=None, report=print, stop_
       stop_after_updates: end early (as an interruption would), leaving a resumable run.
       mesh: split the runner over these devices (``job.shardings`` says how; a mapped
         job must have been built for the same mesh).
+      events: a :class:`jaxplatoon.ppo.events.EventLog` given the same rows as
+        ``metrics.jsonl`` (started with the rows a resume keeps); None: no event files.
     """
     run_dir = Path(run_dir)
     config, total = job.config, job.config.num_updates
@@ -243,24 +248,33 @@ def run_loop(job: Job, run_dir, mesh=None, *, progress=None, report=print, stop_
     metrics_path = run_dir / "metrics.jsonl"
     done, runner, rows = restore_or_init(ckpts, abstract, job.init, metrics_path, total, report)
     runner = put(runner)
+    events = events if main else None
+    if events is not None:
+        events.start(rows)
     t_start, start, seconds = time.perf_counter(), done, 0.0
-    while done < total:
-        if stop_after_updates is not None and done >= stop_after_updates:
-            break
-        n = min(size, total - done)
-        t0 = time.perf_counter()
-        runner, m = run_chunk(runner, n)
-        m = fetch(m)  # rows n onwards of a short last chunk are unused
-        dt = time.perf_counter() - t0
-        seconds += dt
-        new_rows = _rows(m, n, job.members)
-        rows += new_rows
-        done += n
-        if main:
-            atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
-        ckpts.save(done, runner)  # every process writes its own shards
-        if progress is not None:
-            run_s = time.perf_counter() - t_start
-            timing = (dt, run_s, (done - start) * config.batch_size)
-            progress(done, progress_row(rows, new_rows, done, config, job.members, timing))
+    try:
+        while done < total:
+            if stop_after_updates is not None and done >= stop_after_updates:
+                break
+            n = min(size, total - done)
+            t0 = time.perf_counter()
+            runner, m = run_chunk(runner, n)
+            m = fetch(m)  # rows n onwards of a short last chunk are unused
+            dt = time.perf_counter() - t0
+            seconds += dt
+            new_rows = _rows(m, n, job.members)
+            rows += new_rows
+            done += n
+            if main:
+                atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+            if events is not None:
+                events.write(new_rows)
+            ckpts.save(done, runner)  # every process writes its own shards
+            if progress is not None:
+                run_s = time.perf_counter() - t_start
+                timing = (dt, run_s, (done - start) * config.batch_size)
+                progress(done, progress_row(rows, new_rows, done, config, job.members, timing))
+    finally:
+        if events is not None:
+            events.close()
     return runner, rows, seconds

@@ -4,6 +4,7 @@
 A run directory holds
 - ``config.json``: the :class:`TrainConfig` and the seed;
 - ``metrics.jsonl``: one JSON object per PPO update;
+- ``events.out.tfevents.*``: the same rows for TensorBoard (:mod:`jaxplatoon.ppo.events`);
 - ``checkpoints/<update>/``: orbax checkpoints of the whole runner state
   (:mod:`jaxplatoon.ppo.checkpoint`);
 - what ``finish`` writes at the end (the CLI: ``training_curve.png``, ``eval.json``,
@@ -24,9 +25,11 @@ from pathlib import Path
 import jax
 from jax.sharding import NamedSharding, PartitionSpec
 
+from jaxplatoon.config import config_to_dict
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.checkpoint import read_config, write_config
 from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.events import run_log
 from jaxplatoon.ppo.loop import Job, run_loop
 from jaxplatoon.ppo.sharding import MODELS, fetch, model_sharding, runner_shardings
 from jaxplatoon.ppo.train import make_trainer
@@ -42,6 +45,7 @@ def train_run(
     stop_after_updates: int | None = None,
     finish=None,
     mesh=None,
+    tensorboard: bool = True,
 ):
     """Train (or resume) into ``run_dir``; returns ``(runner, metrics_rows)``. A complete
     run ends with ``status.json``.
@@ -62,6 +66,8 @@ def train_run(
         number of devices. After ``jax.distributed.initialize`` a platoon mesh may span
         several processes (hosts): each calls ``train_run`` alike on a shared run
         directory; process 0 writes the files, and every process its checkpoint shards.
+      tensorboard: write TensorBoard event files into ``run_dir`` beside
+        ``metrics.jsonl`` where tensorboardX is installed (:mod:`jaxplatoon.ppo.events`).
     """
     run_dir = Path(run_dir)
     fresh = not (run_dir / "config.json").exists()
@@ -91,9 +97,10 @@ def train_run(
         write_spec,
         shardings=shardings,
     )
+    events = run_log(run_dir, config_to_dict(config), seed) if tensorboard else None
     runner, rows, seconds = run_loop(
         job, run_dir, progress=progress, report=report,
-        stop_after_updates=stop_after_updates, mesh=mesh,
+        stop_after_updates=stop_after_updates, mesh=mesh, events=events,
     )  # fmt: skip
     if len(rows) == config.num_updates:
         host = fetch(runner) if finish else None  # every process takes part in a fetch

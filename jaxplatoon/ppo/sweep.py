@@ -14,6 +14,7 @@ A sweep directory holds
   member's seed and values;
 - ``metrics.jsonl``: one object per update, each metric a list over the members;
 - ``checkpoints/<update>/``: the stacked runner states (resumed like ``train``);
+- ``members/<label>/``: each member's TensorBoard event files (:mod:`jaxplatoon.ppo.events`);
 - ``summary.json``, ``summary.md``: the members ranked by :func:`summarize`;
 - ``best/``: the best member as a complete run directory of its own (``config.json``, its
   checkpoint, ``metrics.jsonl``, training curve, ``eval.json``, ``eval.md``,
@@ -44,6 +45,7 @@ from jaxplatoon.config import config_from_dict, config_to_dict
 from jaxplatoon.io import atomic_write_text, markdown_table
 from jaxplatoon.ppo.checkpoint import Checkpoints, write_config
 from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.events import sweep_log
 from jaxplatoon.ppo.loop import BATCHINGS, member_job, padding, run_loop
 from jaxplatoon.ppo.run import write_status
 from jaxplatoon.ppo.train import Hyper, hyper, make_trainer
@@ -356,6 +358,7 @@ def sweep_run(
     stop_after_updates: int | None = None,
     finish=None,
     mesh=None,
+    tensorboard: bool = True,
 ):
     """Train (or resume) every member of ``sweep`` into ``run_dir``; returns
     ``(runner, metrics_rows, summary)``, ``runner`` stacked over the members.
@@ -370,6 +373,8 @@ def sweep_run(
       mesh: a :func:`jaxplatoon.ppo.sharding.member_mesh` to split the members over its
         devices (padded with copies where they do not split evenly:
         :func:`jaxplatoon.ppo.loop.member_job`).
+      tensorboard: TensorBoard event files per member in ``run_dir/members/`` where
+        tensorboardX is installed (:mod:`jaxplatoon.ppo.events`).
     """
     if jax.process_count() > 1:
         raise ValueError(
@@ -400,9 +405,12 @@ def sweep_run(
             f"{len(members) + padding(len(members), mesh)} with copies and drops the copies' "
             "results"
         )
+    events = None
+    if tensorboard:
+        events = sweep_log(run_dir, config_to_dict(sweep.base), members, sweep.names)
     runner, rows, seconds = run_loop(
         job, run_dir, progress=progress, report=report,
-        stop_after_updates=stop_after_updates, mesh=mesh,
+        stop_after_updates=stop_after_updates, mesh=mesh, events=events,
     )  # fmt: skip
     if len(rows) < sweep.base.num_updates:
         return runner, rows, None

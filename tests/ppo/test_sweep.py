@@ -10,7 +10,9 @@ import pytest
 from jaxplatoon import cli
 from jaxplatoon.ppo import TrainConfig, make_train
 from jaxplatoon.ppo.checkpoint import load_run
+from jaxplatoon.ppo.events import tag
 from jaxplatoon.ppo.sweep import SWEEPABLE, Sweep, member_config, summarize, sweep_run
+from jaxplatoon.testing import event_scalars
 
 BASE = TrainConfig(
     controller="safe_rl",
@@ -81,6 +83,16 @@ def test_a_sweep_resumed_through_the_cli_trains_each_member_as_its_own_config(
     ]
     reward = np.array([r["mean_step_reward"] for r in rows])
     assert reward[-1, 0] != reward[-1, 2] and reward[-1, 0] != reward[-1, 4]
+    # each member's TensorBoard events hold its own column once per update, and its values
+    folders = sorted((tmp_path / "s" / "members").iterdir())
+    assert len(folders) == 8 and folders[-1].name == "member_07_seed1_lr=0.001_tau=0.5"
+    scalars, hparams = event_scalars(folders[-1])
+    for k in ("mean_step_reward", "min_h_cav", "k_cav"):
+        got = scalars[tag(k)]
+        assert [s for s, _ in got] == [r["env_steps"][-1] for r in rows], k
+        np.testing.assert_allclose([x for _, x in got], [r[k][-1] for r in rows], rtol=1e-6)
+    assert hparams["lr"] == pytest.approx(1e-3) and hparams["tau"] == pytest.approx(0.5)
+    assert hparams["seed"] == 1 and hparams["controller"] == "safe_rl"
     # the summary ranks every member by collisions, then return; best/ is the first
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert sorted(e["member"] for e in summary) == list(range(8))

@@ -17,6 +17,7 @@ from jaxplatoon.ppo import PRESETS, TrainConfig, make_train, make_trainer, polic
 from jaxplatoon.ppo import train as ppo_train
 from jaxplatoon.ppo.checkpoint import load_run
 from jaxplatoon.ppo.run import train_run
+from jaxplatoon.testing import event_scalars
 
 SMALL = TrainConfig(
     num_envs=16,
@@ -258,6 +259,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert rows == rows_full
     lines = (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["update"] for x in lines] == [1, 2, 3, 4, 5, 6]
+    _assert_events_are_the_rows(tmp_path / "part", rows_full)
     cfg2, restored = load_run(tmp_path / "part")
     assert cfg2 == cfg and _leaves_equal(restored.agent, full.agent)
     with pytest.raises(ValueError, match="different configuration"):
@@ -276,6 +278,29 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert _leaves_equal(full.agent, resumed.agent) and rows == rows_full
     aside = list((tmp_path / "part" / "damaged_checkpoints").iterdir())
     assert len(aside) == 1 and len([f for f in aside[0].rglob("*") if f.is_file()]) == len(damaged)
+    # updates 5 and 6 were logged before the checkpoint was damaged and again after the
+    # resume from update 4: the events still hold each step once
+    _assert_events_are_the_rows(tmp_path / "part", rows_full)
+
+
+def _assert_events_are_the_rows(run_dir, rows):
+    from jaxplatoon.ppo.events import tag
+
+    pytest.importorskip("tensorboardX")
+    logged, hparams = event_scalars(run_dir)
+    assert hparams["seed"] == 7 and hparams["platoon.tau"] == pytest.approx(0.3)
+    steps = [r["env_steps"] for r in rows]
+    for name in rows[0]:
+        t = tag(name)
+        if t is None:
+            continue
+        want = [(r["env_steps"], r[name]) for r in rows]
+        if name == "mean_return":  # logged once an episode has ended
+            want = [(s, x) for (s, x), r in zip(want, rows, strict=True) if r["episodes"] > 0]
+        got = logged.pop(t, [])
+        assert [s for s, _ in got] == [s for s, _ in want], (t, got, steps)
+        np.testing.assert_allclose([x for _, x in got], [x for _, x in want], rtol=1e-6)
+    assert not logged, f"tags without a metric: {sorted(logged)}"
 
 
 def test_a_damaged_config_names_the_file_and_the_field(tmp_path):
