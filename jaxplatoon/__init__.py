@@ -34,6 +34,7 @@ from jaxplatoon.env import (
     transition,
     true_accelerations,
 )
+from jaxplatoon.pretrained import load_pretrained
 from jaxplatoon.process import use_host_devices
 from jaxplatoon.qp import solve_qp
 from jaxplatoon.rollout import Trajectory, metrics, rollout, simulate

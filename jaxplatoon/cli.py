@@ -313,11 +313,42 @@ def _sweep(args) -> int:
 # ---- evaluate, si-eval, reproduce ---------------------------------------------------------
 
 
+def _add_trained_options(parser, what: str) -> None:
+    """``--run-dir`` and ``--pretrained``: where a trained controller comes from."""
+    from jaxplatoon.pretrained import NAMES
+
+    parser.add_argument("--run-dir", help=f"a run directory (its newest checkpoint is {what})")
+    parser.add_argument(
+        "--pretrained", choices=NAMES, help="a controller shipped with the package "
+        "(paper preset, seed 0; no training needed)",
+    )  # fmt: skip
+
+
+def _trained(args):
+    """``(config, policy)`` of ``--run-dir`` or ``--pretrained``; None where neither is
+    given. Both at once is a ``ValueError``."""
+    from jaxplatoon.ppo.train import trained_policy
+
+    if args.run_dir is not None and args.pretrained is not None:
+        raise ValueError("give --run-dir or --pretrained, not both")
+    if args.pretrained is not None:
+        from jaxplatoon.pretrained import load_pretrained
+
+        ctrl = load_pretrained(args.pretrained)
+        return ctrl.config, ctrl.policy
+    if args.run_dir is not None:
+        from jaxplatoon.ppo.checkpoint import load_run
+
+        cfg, runner = load_run(args.run_dir, report=lambda s: print(s, file=sys.stderr))
+        return cfg, trained_policy(runner, cfg)
+    return None
+
+
 def _evaluate_args(e) -> None:
-    e.add_argument("--run-dir", help="a run directory (its newest checkpoint is evaluated)")
+    _add_trained_options(e, "evaluated")
     e.add_argument(
         "--controller", default="car_following", help="a built-in controller, when no "
-        "--run-dir is given",
+        "--run-dir or --pretrained is given",
     )  # fmt: skip
 
 
@@ -327,22 +358,17 @@ def _evaluate(args) -> int:
     from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.evaluation import eval_markdown, evaluate_controllers
 
-    if args.run_dir is None:
+    trained = _trained(args)
+    if trained is None:
         if args.controller not in BUILTIN:
             return _error(
                 f"unknown controller {args.controller!r}; built-in: {sorted(BUILTIN)} "
-                "(or give --run-dir)"
+                "(or give --run-dir or --pretrained)"
             )
         controllers, platoon = {args.controller: args.controller}, PlatoonConfig()
     else:
-        from jaxplatoon.ppo.checkpoint import load_run
-        from jaxplatoon.ppo.train import trained_policy
-
-        cfg, runner = load_run(args.run_dir, report=lambda s: print(s, file=sys.stderr))
-        controllers = {
-            cfg.controller: trained_policy(runner, cfg),
-            "car_following": "car_following",
-        }
+        cfg, policy = trained
+        controllers = {cfg.controller: policy, "car_following": "car_following"}
         platoon = cfg.platoon
     print(eval_markdown(evaluate_controllers(controllers, platoon, jax.random.key(1234))))
     return 0
@@ -419,17 +445,17 @@ def _reproduce(args) -> int:
 def _falsify_args(f) -> None:
     from jaxplatoon.falsify import SEARCHERS
 
-    f.add_argument("--run-dir", help="a run directory (its newest checkpoint is falsified)")
+    _add_trained_options(f, "falsified")
     f.add_argument(
         "--controller", help=f"a built-in controller ({', '.join(BUILTIN)}), when no "
-        "--run-dir is given",
+        "--run-dir or --pretrained is given",
     )  # fmt: skip
     f.add_argument(
         "--layer", choices=("oracle", "nominal"), help="put the built-in controller behind "
         "the safety layer with this HDV estimate",
     )  # fmt: skip
     f.add_argument("--out", help="output folder (default: the run directory, or "
-                   "runs/falsify_<controller>)")  # fmt: skip
+                   "runs/falsify_<controller> or runs/falsify_pretrained_<name>)")  # fmt: skip
     f.add_argument("--budget", type=int, default=2048, help="episodes per objective and "
                    "searcher (default 2048)")  # fmt: skip
     f.add_argument("--min-norm-budget", type=int, default=256, help="episodes per ball of "
@@ -446,21 +472,19 @@ def _falsify(args) -> int:
     from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.controllers import CONTROLLERS
 
-    if (args.run_dir is None) == (args.controller is None):
-        return _error("give one of --run-dir or --controller")
+    given = [args.run_dir, args.pretrained, args.controller]
+    if sum(x is not None for x in given) != 1:
+        return _error("give one of --run-dir, --pretrained or --controller")
     for name in ("budget", "min_norm_budget", "steps"):
         value = getattr(args, name)
         if value is not None and value < 1:
             return _error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    if args.run_dir is not None:
-        from jaxplatoon.ppo.checkpoint import load_run
-        from jaxplatoon.ppo.train import trained_policy
-
+    if args.controller is None:
         if args.layer is not None:
             return _error("--layer applies to a built-in --controller (a run has its own)")
-        cfg, runner = load_run(args.run_dir, report=lambda s: print(s, file=sys.stderr))
-        policy, platoon = trained_policy(runner, cfg), cfg.platoon
-        title, out = CONTROLLERS[cfg.controller].label, Path(args.out or args.run_dir)
+        cfg, policy = _trained(args)
+        platoon, title = cfg.platoon, CONTROLLERS[cfg.controller].label
+        out = Path(args.out or args.run_dir or f"runs/falsify_pretrained_{args.pretrained}")
     else:
         if args.controller not in BUILTIN:
             return _error(f"unknown controller {args.controller!r}; built-in: {sorted(BUILTIN)}")

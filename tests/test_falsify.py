@@ -118,7 +118,7 @@ def test_cli_falsify_writes_its_report(tmp_path, capsys):
     assert "Minimum-norm collisions" in (out / "falsify.md").read_text()
     capsys.readouterr()
     assert cli.main(["falsify"]) == 2
-    assert "one of --run-dir or --controller" in capsys.readouterr().err
+    assert "one of --run-dir, --pretrained or --controller" in capsys.readouterr().err
     assert cli.main(["falsify", "--controller", "zero", "--budget", "0"]) == 2
     assert "--budget must be >= 1" in capsys.readouterr().err
     assert cli.main(["falsify", "--controller", "ppo"]) == 2
