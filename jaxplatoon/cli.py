@@ -1,5 +1,5 @@
-"""Command line: ``python -m jaxplatoon train|sweep|evaluate|falsify|compare|si-eval|reproduce
-...``.
+"""Command line: ``python -m jaxplatoon train|sweep|evaluate|falsify|compare|animate|si-eval|
+reproduce ...``.
 
 The subcommands are the rows of :data:`COMMANDS` (each its options and its handler); the
 training options are generated from :class:`~jaxplatoon.ppo.config.TrainConfig`'s fields
@@ -525,6 +525,80 @@ def _compare(args) -> int:
     return 0
 
 
+def _animate_args(a) -> None:
+    from jaxplatoon.pretrained import NAMES
+    from jaxplatoon.scenarios import case_studies
+
+    a.add_argument(
+        "controllers", nargs="*", metavar="CONTROLLER", default=list(NAMES), help="run "
+        f"directories, shipped controllers ({', '.join(NAMES)}) or built-in ones "
+        f"({', '.join(BUILTIN)}), one row each (default: the shipped {' and '.join(NAMES)})",
+    )  # fmt: skip
+    a.add_argument(
+        "--scenario", choices=(*case_studies(), "training"), default="S2_hdv3_surges",
+        help="a case study of the paper, or the training scenario's random head "
+        "(default S2_hdv3_surges: HDV 3 surges at +1 m/s^2 behind the CAV)",
+    )  # fmt: skip
+    a.add_argument("--steps", type=int, default=200, help="steps simulated (default 200: 20 s)")
+    a.add_argument("--stride", type=int, default=2, help="steps per frame (default 2)")
+    a.add_argument("--fps", type=int, default=10, help="frames per second (default 10)")
+    a.add_argument("--seed", type=int, default=0, help="the reset's (and the head's) key")
+    a.add_argument("--out", help="a .gif or .mp4 (default runs/animate/<scenario>.gif)")
+
+
+def _animate_controller(spec: str):
+    """``(title, controller, platoon)`` of a run directory, a shipped or a built-in name."""
+    from jaxplatoon.config import PlatoonConfig
+    from jaxplatoon.controllers import CONTROLLERS
+    from jaxplatoon.pretrained import NAMES, load_pretrained
+
+    if Path(spec).is_dir():
+        from jaxplatoon.ppo.checkpoint import load_run
+        from jaxplatoon.ppo.train import trained_policy
+
+        cfg, runner = load_run(spec, report=lambda s: print(s, file=sys.stderr))
+        title = f"{CONTROLLERS[cfg.controller].label} ({Path(spec).name})"
+        return title, trained_policy(runner, cfg), cfg.platoon
+    if spec in NAMES:
+        ctrl = load_pretrained(spec)
+        return f"{CONTROLLERS[spec].label} (shipped)", ctrl.policy, ctrl.config.platoon
+    if spec in BUILTIN:
+        return CONTROLLERS[spec].label, spec, PlatoonConfig()
+    raise ValueError(
+        f"{spec!r} is no run directory, shipped controller ({', '.join(NAMES)}) or built-in "
+        f"one ({', '.join(BUILTIN)})"
+    )
+
+
+def _animate(args) -> int:
+    import jax
+
+    from jaxplatoon.animation import animate_controllers
+    from jaxplatoon.scenarios import case_studies, describe
+
+    for name in ("steps", "stride", "fps"):
+        if getattr(args, name) < 1:
+            return _error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if not args.controllers:
+        return _error("give at least one controller")
+    rows = [_animate_controller(spec) for spec in args.controllers]
+    platoons = {r[2] for r in rows}
+    if len(platoons) > 1:
+        return _error("the controllers were trained on different platoons; animate them apart")
+    disturbance = None if args.scenario == "training" else case_studies()[args.scenario]
+    what = "the training scenario" if disturbance is None else describe(disturbance)
+    out = Path(args.out or f"runs/animate/{args.scenario}.gif")
+    print(f"animating {', '.join(r[0] for r in rows)} in {what}: {args.steps} steps, "
+          f"{-(-(args.steps + 1) // args.stride)} frames -> {out}", flush=True)  # fmt: skip
+    animate_controllers(
+        {title: c for title, c, _ in rows}, out, disturbance=disturbance,
+        platoon=platoons.pop(), key=jax.random.key(args.seed), steps=args.steps,
+        fps=args.fps, stride=args.stride,
+    )  # fmt: skip
+    print(f"wrote {out}")
+    return 0
+
+
 def _layered(controller: str, estimate: str, platoon):
     from jaxplatoon import si
     from jaxplatoon.safety import safe_policy
@@ -582,6 +656,14 @@ COMMANDS = {
         "Overlay the training curves of two or more run or sweep directories (a sweep's "
         "members as a mean with a 95 % band), and put their evaluations and the config "
         "fields that differ side by side. Writes compare.png and compare.md to --out.",
+    ),
+    "animate": Command(
+        _animate_args, _animate, "animate controllers side by side on a scenario (GIF/MP4)",
+        "Roll out each controller from the same reset on the same scenario and write an "
+        "animation, one row per controller: the platoon on the road (the CAV in red, the "
+        "HDVs in blue, the spacings), the CAV's executed acceleration and the policy's "
+        "request (the CAV outlined in orange where the safety layer moves it), and the CBF "
+        "values as bars and over time. A .gif needs nothing more; a .mp4 needs ffmpeg.",
     ),
     "si-eval": Command(
         _si_eval_args, _si_eval, "acceleration-prediction MSE of learned SI and RLS"

@@ -1,6 +1,7 @@
 """Figures (PNG, matplotlib with the Agg backend), each written atomically: a run's
-training curve, and the helpers the reproduction's figures (:mod:`jaxplatoon.paper.figures`)
-share."""
+training curve, the helpers the reproduction's figures (:mod:`jaxplatoon.paper.figures`)
+share, and animations of rollouts (:func:`animate`, :func:`animate_controllers`, from
+:mod:`jaxplatoon.animation`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxplatoon.animation import animate, animate_controllers  # noqa: F401 (figures.animate)
 from jaxplatoon.controllers import CONTROLLERS
 from jaxplatoon.io import atomic_write_bytes
 

@@ -99,11 +99,13 @@ class PlatoonEnv(gym.Env):
         self.render_mode = render_mode
         self.state: platoon_env.EnvState | None = None
         self._key = None
+        self._last_u = None  # the CAV's executed acceleration, drawn by render()
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         self._key, k = jax.random.split(_seed_key(self.np_random))
         obs, self.state = _reset(k, self.params)
+        self._last_u = None
         return np.asarray(obs, np.float32), {}
 
     def step(self, action):
@@ -114,42 +116,17 @@ class PlatoonEnv(gym.Env):
         obs, self.state, reward, term, trunc, info = _step(
             k, self.state, jnp.float32(u[0]), self.params
         )
+        self._last_u = float(info["u"])
         return np.asarray(obs, np.float32), float(reward), bool(term), bool(trunc), _info(info)
 
     def render(self):
         if self.render_mode != "rgb_array" or self.state is None:
             return None
-        return draw_platoon(np.asarray(self.state.s), np.asarray(self.state.v), self.params.cav)
+        from jaxplatoon.animation import frame_image
 
-
-def draw_platoon(s, v, cav: int, width: int = 640, height: int = 160) -> np.ndarray:
-    """An RGB image (height, width, 3) of the platoon: the head at the right, each vehicle
-    a box placed by the spacings, the CAV in red, speeds written above."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    x = -np.concatenate([[0.0], np.cumsum(s[1:])])  # front bumpers, head at 0
-    fig = Figure(figsize=(width / 100, height / 100), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.02, 0.25, 0.96, 0.6))
-    length = 4.5
-    for i, (xi, vi) in enumerate(zip(x, v, strict=True)):
-        color = "tab:red" if i == cav else "tab:blue"
-        ax.add_patch(_box(xi - length, length, color))
-        ax.text(xi - length / 2, 1.3, f"{vi:.1f}", ha="center", fontsize=7)
-    ax.set_xlim(x.min() - 2 * length, 2 * length)
-    ax.set_ylim(-1.0, 2.2)
-    ax.set_yticks([])
-    ax.set_xlabel("position relative to the head (m); speeds in m/s", fontsize=7)
-    ax.tick_params(labelsize=7)
-    fig.canvas.draw()
-    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-
-
-def _box(x0, length, color):
-    from matplotlib.patches import Rectangle
-
-    return Rectangle((x0, 0.0), length, 1.0, color=color)
+        p = self.params
+        t = float(self.state.t) * float(p.dt)
+        return frame_image(self.state.s, self.state.v, p.cav, float(p.tau), t=t, u=self._last_u)
 
 
 class PlatoonVectorEnv(VectorEnv):
@@ -186,6 +163,7 @@ class PlatoonVectorEnv(VectorEnv):
         self._vstep = jax.jit(jax.vmap(platoon_env.step, in_axes=(0, 0, 0, p_axis)))
         self.state: platoon_env.EnvState | None = None
         self._key = None
+        self._last_u = None  # the CAV's executed acceleration, drawn by render()
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)

@@ -1,0 +1,388 @@
+"""Animations of rollouts: the platoon on a road, frame by frame (``python -m jaxplatoon
+animate``, :func:`animate`), and the single frame the Gymnasium adapter's ``render()``
+draws (:func:`frame_image`).
+
+A frame shows one platoon per row, several controllers on the same scenario one above the
+other:
+
+- the road, in a frame moving at the equilibrium speed v* (a vehicle drawn standing still
+  drives at v*; lane marks pass at the platoon's true speed); the head in grey, the HDVs
+  in blue, the CAV in red; each gap labelled with its spacing (red once it closes);
+- the CAV's executed acceleration u as an arrow, with the policy's request u_rl beside it
+  (dashed) and the CAV outlined in orange while the safety layer moves it (|u - u_rl| >
+  :data:`ACTS`);
+- the CBF values, h_c = s_c - tau v_c for the CAV and the reduced-order h_j of each
+  follower, as bars (green >= 0, red < 0) and as time series up to the frame.
+
+The numbers of a frame are a :class:`Scene` (pure numpy, tested on its own); drawing
+only reads them. Files are GIF (pillow) or MP4 (ffmpeg, where it is on the PATH), written
+atomically.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+VEHICLE_LENGTH = 4.5  # m, as drawn (the model's spacing is the gap between bumpers)
+ACTS = 0.01  # m/s^2: the layer counts as acting above this correction
+LANE_MARK = 12.0  # m between lane marks (3 m dash, 9 m gap)
+ARROW = 8.0  # m of arrow per m/s^2
+COLORS = {"head": "0.45", "HDV": "tab:blue", "CAV": "tab:red"}
+LAYER_COLOR = "tab:orange"
+
+
+class Scene(NamedTuple):
+    """The numbers of one frame of one platoon (vehicle axis first)."""
+
+    t: float  # s
+    front: np.ndarray  # (n,) front bumpers, m, in the frame moving at v*
+    v: np.ndarray  # (n,) m/s
+    s: np.ndarray  # (n,) spacings, m (s[0], the head's, unused)
+    roles: tuple  # (n,) "head", "HDV" or "CAV"
+    names: tuple  # (n,) "head", "HDV 1", "CAV", ...
+    h: dict  # {"h_c": ..., "h_3": ...}: the CBF values, m
+    u: float | None  # the CAV's executed acceleration, m/s^2
+    u_rl: float | None  # the policy's request before the safety layer, m/s^2
+    road: float  # m the head has driven (places the lane marks)
+
+    @property
+    def layer_acts(self) -> bool:
+        return self.u is not None and self.u_rl is not None and abs(self.u - self.u_rl) > ACTS
+
+    @property
+    def collided(self) -> bool:
+        return bool(np.any(self.s[1:] <= 0.0))
+
+
+def roles(n: int, cav: int) -> tuple[tuple, tuple]:
+    """``(roles, names)`` of a platoon of ``n`` with the CAV at ``cav``."""
+    role = tuple("head" if i == 0 else "CAV" if i == cav else "HDV" for i in range(n))
+    names = tuple("head" if i == 0 else "CAV" if i == cav else f"HDV {i}" for i in range(n))
+    return role, names
+
+
+def cbf_names(n: int, cav: int) -> tuple:
+    return ("h_c", *(f"h_{j}" for j in range(cav + 1, n)))
+
+
+def scene(s, v, cav: int, tau: float, *, t=0.0, head=0.0, road=0.0, u=None, u_rl=None) -> Scene:
+    """One frame from a state: spacings ``s`` and speeds ``v`` (n,), the head's front
+    bumper at ``head`` m in the moving frame and ``road`` m driven."""
+    from jaxplatoon.cbf import cbf_values
+
+    s, v = np.asarray(s, np.float64), np.asarray(v, np.float64)
+    gaps = np.concatenate([[0.0], np.cumsum(s[1:] + VEHICLE_LENGTH)])
+    h_c, h_f = (np.asarray(x, np.float64) for x in cbf_values(s, v, cav, tau))
+    values = np.concatenate([[h_c], h_f])
+    role, names = roles(len(s), cav)
+    u = None if u is None else float(u)
+    u_rl = None if u_rl is None else float(u_rl)
+    return Scene(float(t), head - gaps, v, s, role, names,
+                 dict(zip(cbf_names(len(s), cav), values.tolist(), strict=True)),
+                 u, u_rl, float(road))  # fmt: skip
+
+
+def scenes(study: dict, tau: float, v_star: float) -> list[Scene]:
+    """Every frame of a :func:`jaxplatoon.analysis.case_study` (T + 1 states): the head
+    placed by integrating its speed, relative to a frame moving at ``v_star``."""
+    t = np.asarray(study["t"], np.float64)
+    v0 = np.asarray(study["v"], np.float64)[:, 0]
+    dt = t[1] - t[0] if len(t) > 1 else 0.1
+    road = np.concatenate([[0.0], np.cumsum(v0[:-1] * dt)])
+    head = road - v_star * t
+    u, u_rl = np.asarray(study["u"]), np.asarray(study["u_rl"])
+    cav = int(study["cav"])
+    out = []
+    for i in range(len(t)):
+        k = min(i, len(u) - 1)  # the command taken from state i (the last state: the last)
+        out.append(scene(study["s"][i], study["v"][i], cav, tau, t=t[i], head=head[i],
+                         road=road[i], u=u[k], u_rl=u_rl[k]))  # fmt: skip
+    return out
+
+
+class Limits(NamedTuple):
+    """Axis ranges shared by every frame (and every row) of an animation."""
+
+    x: tuple
+    h: tuple
+    t: tuple
+
+
+def limits(rows: list[list[Scene]]) -> Limits:
+    fronts = np.concatenate([np.stack([sc.front for sc in r]).ravel() for r in rows])
+    hs = np.array([x for r in rows for sc in r for x in sc.h.values()])
+    ts = [sc.t for r in rows for sc in r]
+    lo, hi = fronts.min() - VEHICLE_LENGTH - 6.0, fronts.max() + 10.0
+    h_lo, h_hi = min(hs.min(), 0.0), max(hs.max(), 1.0)
+    pad = 0.08 * (h_hi - h_lo)
+    return Limits((lo, hi), (h_lo - pad, h_hi + pad), (min(ts), max(ts)))
+
+
+class View:
+    """One platoon's panels: the road (``road``), the CBF bars (``bars``) and, in an
+    animation, the CBF values over time (``history``). The artists are made once and
+    moved by :meth:`show`, which is what makes a frame cheap to draw."""
+
+    def __init__(self, road, bars, history, first: Scene, lim: Limits, title: str = ""):
+        from matplotlib.patches import Rectangle
+
+        self.lim, self.title = lim, title
+        n = len(first.front)
+        road.set_xlim(*lim.x)
+        road.set_ylim(-1.6, 3.3)
+        road.set_yticks([])
+        road.tick_params(labelsize=6)
+        road.set_xlabel("m, in a frame moving at v* (speeds in m/s under the vehicles)",
+                        fontsize=6)  # fmt: skip
+        road.add_patch(Rectangle((lim.x[0], -0.35), lim.x[1] - lim.x[0], 1.7, color="0.92",
+                                 zorder=0))  # fmt: skip
+        (self.marks,) = road.plot([], [], color="white", lw=2, zorder=1)
+        self.boxes = [
+            road.add_patch(Rectangle((0, 0), VEHICLE_LENGTH, 1.0, zorder=3,
+                                     facecolor=COLORS[first.roles[i]], edgecolor="k", lw=0.5))
+            for i in range(n)
+        ]  # fmt: skip
+        self.names = [
+            road.text(0, 1.15, first.names[i], ha="center", fontsize=7,
+                      weight="bold" if first.roles[i] == "CAV" else None)
+            for i in range(n)
+        ]  # fmt: skip
+        self.speeds = [road.text(0, -0.75, "", ha="center", fontsize=6) for _ in range(n)]
+        self.gaps = [road.text(0, 0.35, "", ha="center", fontsize=6) for _ in range(n)]
+        self.cav = first.roles.index("CAV")
+        (self.u_arrow,) = road.plot([], [], color="tab:red", lw=2.5, zorder=4,
+                                    solid_capstyle="butt")  # fmt: skip
+        (self.u_head,) = road.plot([], [], marker=">", color="tab:red", ms=5, zorder=4, ls="")
+        (self.rl_arrow,) = road.plot([], [], color="0.35", lw=1.2, ls="--", zorder=4)
+        (self.rl_head,) = road.plot([], [], marker=">", color="0.35", ms=4, zorder=4, ls="",
+                                    mfc="none")  # fmt: skip
+        self.said = road.text(lim.x[0] + 1, 2.75, "", fontsize=7)
+        self.head = road.set_title("", fontsize=8, loc="left")
+        self.bar_rects = None
+        if bars is not None:
+            names = list(first.h)
+            self.bar_rects = bars.barh(names, np.zeros(len(names)))
+            bars.axvline(0, color="k", lw=0.8)
+            bars.set_xlim(*lim.h)
+            bars.invert_yaxis()
+            bars.tick_params(labelsize=6)
+            bars.set_title("CBF values (m)", fontsize=7)
+        self.lines = None
+        if history is not None:
+            history.axhline(0, color="k", lw=0.6)
+            history.set_xlim(*lim.t)
+            history.set_ylim(*lim.h)
+            history.tick_params(labelsize=6)
+            history.set_xlabel("t (s)", fontsize=6)
+            self.lines = {name: history.plot([], [], lw=1.1, label=name)[0] for name in first.h}
+            self.faint = {name: history.plot([], [], lw=0.6, alpha=0.25,
+                                             color=line.get_color())[0]
+                          for name, line in self.lines.items()}  # fmt: skip
+            (self.acts,) = history.plot([], [], color=LAYER_COLOR, lw=4,
+                                        solid_capstyle="butt", label="layer acts")  # fmt: skip
+            self.cursor = history.axvline(lim.t[0], color="0.3", lw=0.6)
+            history.legend(fontsize=5, loc="upper right", ncol=4)
+
+    def artists(self) -> list:
+        """What :meth:`show` moves, in drawing order."""
+        out = [self.marks, *self.boxes, *self.names, *self.speeds, *self.gaps[1:]]
+        out += [self.u_arrow, self.u_head, self.rl_arrow, self.rl_head, self.said, self.head]
+        out += list(self.bar_rects or ())
+        if self.lines is not None:
+            out += [*self.faint.values(), *self.lines.values(), self.acts, self.cursor]
+        return out
+
+    def show(self, sc: Scene, row: list[Scene] | None = None, i: int = 0) -> None:
+        """Draw ``sc`` (frame ``i`` of ``row``, whose history the time series show)."""
+        lo, hi = self.lim.x
+        # lane marks stand at multiples of LANE_MARK on the road: in the moving frame,
+        # where the head (driven ``road`` m) is drawn at front[0], at k L + front[0] - road
+        first = np.floor(lo / LANE_MARK) * LANE_MARK - LANE_MARK
+        starts = np.arange(first, hi + LANE_MARK, LANE_MARK) + (sc.front[0] - sc.road) % LANE_MARK
+        xs = np.stack([starts, starts + 3.0, np.full_like(starts, np.nan)], 1).ravel()
+        self.marks.set_data(xs, np.where(np.isnan(xs), np.nan, -0.35))
+        for k, x in enumerate(sc.front):
+            acting = k == self.cav and sc.layer_acts
+            box = self.boxes[k]
+            box.set_x(x - VEHICLE_LENGTH)
+            box.set_edgecolor(LAYER_COLOR if acting else "k")
+            box.set_linewidth(3 if acting else 0.5)
+            self.names[k].set_x(x - VEHICLE_LENGTH / 2)
+            self.speeds[k].set_position((x - VEHICLE_LENGTH / 2, -0.75))
+            self.speeds[k].set_text(f"{sc.v[k]:.1f}")
+            if k > 0:  # the gap ahead of vehicle k
+                self.gaps[k].set_position((x + sc.s[k] / 2, 0.35))
+                self.gaps[k].set_text(f"{sc.s[k]:.1f} m")
+                self.gaps[k].set_color("tab:red" if sc.s[k] <= 0 else "0.2")
+        centre = sc.front[self.cav] - VEHICLE_LENGTH / 2
+        for line, head, u, y in ((self.u_arrow, self.u_head, sc.u, 1.95),
+                                 (self.rl_arrow, self.rl_head, sc.u_rl, 2.3)):  # fmt: skip
+            if u is None:
+                line.set_data([], [])
+                head.set_data([], [])
+                continue
+            tip = centre + ARROW * u
+            line.set_data([centre, tip], [y, y])
+            head.set_data([tip], [y])
+            head.set_marker(">" if u >= 0 else "<")
+        if sc.u is not None:
+            said = f"u {sc.u:+.2f}" + ("" if sc.u_rl is None else f"  u_rl {sc.u_rl:+.2f}")
+            layer = f"   layer {sc.u - sc.u_rl:+.2f} m/s^2" if sc.layer_acts else ""
+            self.said.set_text(said + " m/s^2" + layer)
+            self.said.set_color(LAYER_COLOR if sc.layer_acts else "0.2")
+        crash = "  COLLISION" if sc.collided else ""
+        self.head.set_text(f"{self.title}   t = {sc.t:5.1f} s{crash}".strip())
+        self.head.set_color("tab:red" if sc.collided else "k")
+        if self.bar_rects is not None:
+            for rect, value in zip(self.bar_rects, sc.h.values(), strict=True):
+                rect.set_width(value)
+                rect.set_color("tab:green" if value >= 0 else "tab:red")
+        if self.lines is not None and row is not None:
+            t = np.array([x.t for x in row])
+            for name, line in self.lines.items():
+                h = np.array([x.h[name] for x in row])
+                line.set_data(t[: i + 1], h[: i + 1])
+                self.faint[name].set_data(t, h)
+            acts = np.array([x.layer_acts for x in row[: i + 1]])
+            y0 = self.lim.h[0] + 0.03 * (self.lim.h[1] - self.lim.h[0])
+            self.acts.set_data(t[: i + 1], np.where(acts, y0, np.nan))
+            self.cursor.set_xdata([t[i], t[i]])
+
+
+def _figure(rows: int, width: float = 9.0, row_height: float = 2.6):
+    """A figure with ``rows`` platoons' panels: ``(fig, [(road, bars, history), ...])``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, row_height * rows))
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(2 * rows, 2, width_ratios=(4.2, 1), height_ratios=(1.25, 1) * rows,
+                            hspace=0.9, wspace=0.12, left=0.04, right=0.98, top=0.95,
+                            bottom=0.07)  # fmt: skip
+    axes = [(fig.add_subplot(grid[2 * r, 0]), fig.add_subplot(grid[2 * r, 1]),
+             fig.add_subplot(grid[2 * r + 1, :])) for r in range(rows)]  # fmt: skip
+    return fig, axes
+
+
+def frame_image(s, v, cav: int, tau: float, *, t=0.0, u=None, title="", width=800) -> np.ndarray:
+    """An RGB image (height, width, 3) of one state: the road and the CBF bars of an
+    animation's frame (the Gymnasium adapter's ``render()``)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    sc = scene(s, v, cav, tau, t=t, u=u)
+    fig = Figure(figsize=(width / 100, 1.9), dpi=100)
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(1, 2, width_ratios=(4.2, 1), wspace=0.12, left=0.03, right=0.98,
+                            top=0.85, bottom=0.25)  # fmt: skip
+    road, bars = fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])
+    View(road, bars, None, sc, limits([[sc]]), title).show(sc)
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def animate(studies: dict, path, *, tau: float, v_star: float, fps: int = 10,
+            stride: int = 1, dpi: int = 80) -> Path:  # fmt: skip
+    """Write the rollouts ``studies`` (``{title: case_study(...)}``, one row each, on the
+    same time axis) as an animation at ``path`` (``.gif`` or ``.mp4``), one frame per
+    ``stride`` steps; returns the path."""
+    import shutil
+
+    path = Path(path)
+    if path.suffix not in (".gif", ".mp4"):
+        raise ValueError(f"{path}: write a .gif or a .mp4")
+    if path.suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        raise ValueError(f"{path}: an MP4 needs ffmpeg on the PATH; write a .gif instead")
+    if not studies:
+        raise ValueError("animate: no rollout to draw")
+    if stride < 1 or fps < 1:
+        raise ValueError(f"animate: stride and fps must be >= 1, got {stride} and {fps}")
+    rows = [scenes(st, tau, v_star) for st in studies.values()]
+    frames = list(render_frames(rows, list(studies), range(0, max(map(len, rows)), stride), dpi))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        (_write_gif if path.suffix == ".gif" else _write_mp4)(frames, tmp, fps)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def render_frames(rows: list[list[Scene]], titles, frames, dpi: int = 80):
+    """RGB images (height, width, 3) of ``frames`` (indices) of ``rows``, one platoon per
+    row. The panels' axes and labels are drawn once; each frame restores them and draws
+    only the moving artists (matplotlib's blitting)."""
+    lim = limits(rows)
+    fig, axes = _figure(len(rows))
+    fig.set_dpi(dpi)
+    views = [View(*ax, r[0], lim, t) for ax, r, t in zip(axes, rows, titles, strict=True)]
+    moving = [a for v in views for a in v.artists()]
+    for a in moving:
+        a.set_animated(True)
+    canvas = fig.canvas
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    for i in frames:
+        canvas.restore_region(background)
+        for view, row in zip(views, rows, strict=True):
+            k = min(i, len(row) - 1)
+            view.show(row[k], row, k)
+        for a in moving:
+            fig.draw_artist(a)
+        yield np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def _write_gif(frames, path, fps: int, colors: int = 64) -> None:
+    """The frames on one palette of ``colors``, taken from a sample of them (a figure has
+    few colours: a third of the size of per-frame palettes, and no flicker)."""
+    from PIL import Image
+
+    sample = np.concatenate(frames[:: max(1, len(frames) // 12)], axis=0)
+    palette = Image.fromarray(sample).quantize(colors=colors, method=Image.Quantize.MEDIANCUT)
+    images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE)
+              for f in frames]  # fmt: skip
+    images[0].save(path, format="GIF", save_all=True, append_images=images[1:],
+                   duration=round(1000 / fps), loop=0, optimize=True)  # fmt: skip
+
+
+def _write_mp4(frames, path, fps: int) -> None:
+    import subprocess
+
+    h, w, _ = frames[0].shape
+    cmd = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+           "-s", f"{w}x{h}", "-r", str(fps), "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+           "-pix_fmt", "yuv420p", "-vcodec", "libx264", "-f", "mp4", path]  # fmt: skip
+    subprocess.run(cmd, input=b"".join(f.tobytes() for f in frames), check=True)
+
+
+def animate_controllers(controllers: dict, path, *, disturbance=None, platoon=None, key=None,
+                        steps: int = 200, **kw) -> Path:  # fmt: skip
+    """Roll out each of ``controllers`` (``{title: controller}``, anything
+    :func:`jaxplatoon.simulate` takes) from the same reset on the same scenario
+    (``disturbance``, default none: the training scenario's random head) for ``steps``
+    steps and :func:`animate` them side by side; ``kw`` goes to :func:`animate`."""
+    import jax
+
+    from jaxplatoon import env
+    from jaxplatoon.analysis import case_study
+    from jaxplatoon.config import PlatoonConfig
+    from jaxplatoon.controllers import as_policy
+
+    platoon = PlatoonConfig() if platoon is None else platoon
+    params = env.make_params(platoon.replace(heterogeneous=False))
+    if disturbance is not None:
+        params = env.scenario_params(params, disturbance)
+    key = jax.random.key(0) if key is None else key
+    run = jax.jit(lambda pol, k: case_study(pol, params, k, steps), static_argnums=0)
+    studies = {title: jax.device_get(run(as_policy(c), key)) for title, c in controllers.items()}
+    return animate(studies, path, tau=float(params.tau), v_star=float(params.v_star), **kw)
