@@ -21,12 +21,12 @@ atomically.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+
+from jaxplatoon.io import atomic_write
 
 VEHICLE_LENGTH = 4.5  # m, as drawn (the model's spacing is the gap between bumpers)
 ACTS = 0.01  # m/s^2: the layer counts as acting above this correction
@@ -304,17 +304,8 @@ def animate(studies: dict, path, *, tau: float, v_star: float, fps: int = 10,
         raise ValueError(f"animate: stride and fps must be >= 1, got {stride} and {fps}")
     rows = [scenes(st, tau, v_star) for st in studies.values()]
     frames = list(render_frames(rows, list(studies), range(0, max(map(len, rows)), stride), dpi))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        (_write_gif if path.suffix == ".gif" else _write_mp4)(frames, tmp, fps)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write = _write_gif if path.suffix == ".gif" else _write_mp4
+    atomic_write(path, lambda tmp: write(frames, tmp, fps))
     return path
 
 
