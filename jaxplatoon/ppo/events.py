@@ -104,11 +104,10 @@ class EventLog:
         """Append ``rows`` (after ``metrics.jsonl`` holds them) and flush."""
         if self._writers is None:
             raise RuntimeError("EventLog.write before start")
-        several = len(self._writers) > 1
         for r in rows:
-            step = int(_first(r["env_steps"]))
-            for j, w in enumerate(self._writers):
-                row = {k: (x[j] if several else _first(x)) for k, x in r.items()}
+            for j, w in enumerate(self._writers):  # member j's values (lists over members)
+                row = {k: (x[j] if isinstance(x, list) else x) for k, x in r.items()}
+                step = int(row["env_steps"])
                 for name, x in row.items():
                     t = tag(name)
                     if t is None or x is None or (name == "mean_return" and not row["episodes"]):
@@ -121,10 +120,6 @@ class EventLog:
         for w in self._writers or ():
             w.close()
         self._writers = None
-
-
-def _first(x):
-    return x[0] if isinstance(x, list) else x
 
 
 def member_label(member: dict, names) -> str:
