@@ -327,21 +327,27 @@ def _add_trained_options(parser, what: str) -> None:
 def _trained(args):
     """``(config, policy)`` of ``--run-dir`` or ``--pretrained``; None where neither is
     given. Both at once is a ``ValueError``."""
-    from jaxplatoon.ppo.train import trained_policy
-
     if args.run_dir is not None and args.pretrained is not None:
         raise ValueError("give --run-dir or --pretrained, not both")
     if args.pretrained is not None:
+        return _load_trained(pretrained=args.pretrained)
+    if args.run_dir is not None:
+        return _load_trained(run_dir=args.run_dir)
+    return None
+
+
+def _load_trained(run_dir=None, pretrained=None):
+    """``(config, policy)`` of a run directory's newest checkpoint or a shipped name."""
+    if pretrained is not None:
         from jaxplatoon.pretrained import load_pretrained
 
-        ctrl = load_pretrained(args.pretrained)
+        ctrl = load_pretrained(pretrained)
         return ctrl.config, ctrl.policy
-    if args.run_dir is not None:
-        from jaxplatoon.ppo.checkpoint import load_run
+    from jaxplatoon.ppo.checkpoint import load_run
+    from jaxplatoon.ppo.train import trained_policy
 
-        cfg, runner = load_run(args.run_dir, report=lambda s: print(s, file=sys.stderr))
-        return cfg, trained_policy(runner, cfg)
-    return None
+    cfg, runner = load_run(run_dir, report=lambda s: print(s, file=sys.stderr))
+    return cfg, trained_policy(runner, cfg)
 
 
 def _evaluate_args(e) -> None:
@@ -550,18 +556,14 @@ def _animate_controller(spec: str):
     """``(title, controller, platoon)`` of a run directory, a shipped or a built-in name."""
     from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.controllers import CONTROLLERS
-    from jaxplatoon.pretrained import NAMES, load_pretrained
+    from jaxplatoon.pretrained import NAMES
 
     if Path(spec).is_dir():
-        from jaxplatoon.ppo.checkpoint import load_run
-        from jaxplatoon.ppo.train import trained_policy
-
-        cfg, runner = load_run(spec, report=lambda s: print(s, file=sys.stderr))
-        title = f"{CONTROLLERS[cfg.controller].label} ({Path(spec).name})"
-        return title, trained_policy(runner, cfg), cfg.platoon
+        cfg, policy = _load_trained(run_dir=spec)
+        return f"{CONTROLLERS[cfg.controller].label} ({Path(spec).name})", policy, cfg.platoon
     if spec in NAMES:
-        ctrl = load_pretrained(spec)
-        return f"{CONTROLLERS[spec].label} (shipped)", ctrl.policy, ctrl.config.platoon
+        cfg, policy = _load_trained(pretrained=spec)
+        return f"{CONTROLLERS[spec].label} (shipped)", policy, cfg.platoon
     if spec in BUILTIN:
         return CONTROLLERS[spec].label, spec, PlatoonConfig()
     raise ValueError(

@@ -78,3 +78,16 @@ def test_evaluate_pretrained_prints_its_table(capsys):
     assert "| ppo |" in out and "| car_following |" in out and "S2 surge behind" in out
     assert cli.main(["evaluate", "--pretrained", "ppo", "--run-dir", "x"]) == 2
     assert "not both" in capsys.readouterr().err
+
+
+def test_export_ships_only_what_the_recorded_command_trains(tmp_path):
+    from jaxplatoon.ppo.checkpoint import write_config
+
+    run = tmp_path / "run"
+    write_config(run, PRESETS["fast"].replace(controller="ppo"), 0)
+    with pytest.raises(ValueError, match="is not what `python -m jaxplatoon train --preset"):
+        pretrained.export(run, "ppo", root=tmp_path)
+    write_config(run, PRESETS["paper"].replace(controller="ppo"), 3)  # another seed
+    with pytest.raises(ValueError, match="is not what"):
+        pretrained.export(run, "ppo", root=tmp_path)
+    assert not (tmp_path / "ppo").exists()

@@ -157,16 +157,22 @@ def evaluate(ctrl: Pretrained) -> dict:
 def export(run_dir, name: str, root=None, report=print) -> Pretrained:
     """Ship the run in ``run_dir`` (its newest checkpoint) as the pretrained ``name`` under
     ``root`` (default: the package's folder): written beside, then renamed into place. The
-    recorded evaluation is that of the restored (shipped) parts."""
+    run must be what :func:`train_command` trains (a ``ValueError`` says what differs).
+    The recorded evaluation is that of the restored (shipped) parts."""
     import shutil
 
     from jaxplatoon import __version__
     from jaxplatoon.io import atomic_write_bytes, atomic_write_text
-    from jaxplatoon.ppo.checkpoint import load_run, write_config
+    from jaxplatoon.ppo import PRESETS
+    from jaxplatoon.ppo.checkpoint import load_run, read_config, write_config
     from jaxplatoon.ppo.train import PolicyParts
 
+    config, seed = read_config(run_dir)
+    if config != PRESETS[PRESET].replace(controller=name) or seed != SEED:
+        raise ValueError(
+            f"{run_dir} is not what `{train_command(name)}` trains; the shipped {name!r} must be"
+        )
     config, runner = load_run(run_dir, report=report)
-    seed = json.loads((Path(run_dir) / "config.json").read_text())["seed"]
     root = Path(root or HERE)
     tmp = root / f".{name}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
