@@ -19,7 +19,10 @@ TINY = TrainConfig(
 def test_compare_overlays_two_runs_and_names_what_differs(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     train_run(TINY, a, seed=0, report=lambda s: None)
-    train_run(TINY.replace(lr=1e-3), b, seed=1, report=lambda s: None)
+    train_run(TINY.replace(lr=1e-3), b, seed=1, report=lambda s: None, tensorboard=False)
+    # TensorBoard events where asked (the default, tensorboardX being a dev dependency)
+    assert len(list(a.glob("events.out.tfevents.*"))) == 1
+    assert not list(b.glob("events.out.tfevents.*"))
     run = load(a)
     rows = [json.loads(line) for line in (a / "metrics.jsonl").read_text().splitlines()]
     expected = [r["mean_return"] if r["episodes"] > 0 else np.nan for r in rows]
