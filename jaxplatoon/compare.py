@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxplatoon.config import flat_dict
 from jaxplatoon.io import atomic_write_text, markdown_table
 
 EVAL_KEYS = ("mean_return", "collision_rate", "mean_headway", "string_stability", "mean_abs_u_safe")
@@ -30,16 +31,6 @@ class Run(NamedTuple):
     evaluation: dict | None  # the trained controller's training-scenario metrics
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def load(run_dir) -> Run:
     """A run directory (``train``) or a sweep directory (``sweep``; its members are the
     band); a ``ValueError`` names what is missing."""
@@ -52,11 +43,15 @@ def load(run_dir) -> Run:
         raise ValueError(f"{rows_path} holds no updates yet")
     if (d / "sweep.json").is_file():
         sweep = json.loads((d / "sweep.json").read_text())
-        config = {**_flat(sweep["base"]), "seeds": sweep.get("seeds"), "grid": sweep.get("grid")}
+        config = {
+            **flat_dict(sweep["base"]),
+            "seeds": sweep.get("seeds"),
+            "grid": sweep.get("grid"),
+        }
         ev_dir = d / "best"
     elif (d / "config.json").is_file():
         saved = json.loads((d / "config.json").read_text())
-        config = {**_flat(saved.get("config", {})), "seed": saved.get("seed")}
+        config = {**flat_dict(saved.get("config", {})), "seed": saved.get("seed")}
         ev_dir = d
     else:
         raise ValueError(f"{d} has neither config.json nor sweep.json")

@@ -231,6 +231,18 @@ def config_to_dict(config) -> dict:
     return dataclasses.asdict(config)
 
 
+def flat_dict(d: dict, prefix: str = "") -> dict:
+    """A nested dict (e.g. :func:`config_to_dict`'s) with dotted keys:
+    ``{"platoon": {"tau": 0.3}}`` -> ``{"platoon.tau": 0.3}``."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flat_dict(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def config_from_dict(cls, data, where: str = "config"):
     """Rebuild the frozen dataclass ``cls`` from :func:`config_to_dict`'s output, recursively.
 

@@ -23,6 +23,8 @@ import os
 import time
 from pathlib import Path
 
+from jaxplatoon.config import flat_dict
+
 EVENTS_GLOB = "events.out.tfevents.*"
 # metric -> group: the first group whose prefixes the name starts with; the rest are ppo/
 GROUPS = (
@@ -55,16 +57,10 @@ def _hparam(v):
     return v if isinstance(v, bool | int | float | str) else str(v)
 
 
-def flat_hparams(doc: dict, prefix: str = "") -> dict:
+def flat_hparams(doc: dict) -> dict:
     """A nested config dict as TensorBoard hyperparameters: dotted names, scalar values
     (anything else, e.g. a tuple, as its string)."""
-    out = {}
-    for k, v in doc.items():
-        if isinstance(v, dict):
-            out.update(flat_hparams(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = _hparam(v)
-    return out
+    return {k: _hparam(v) for k, v in flat_dict(doc).items()}
 
 
 class EventLog:
