@@ -124,14 +124,16 @@ def limits(rows: list[list[Scene]]) -> Limits:
 
 
 class View:
-    """One platoon's panels: the road (``road``), the CBF bars (``bars``) and, in an
-    animation, the CBF values over time (``history``). The artists are made once and
-    moved by :meth:`show`, which is what makes a frame cheap to draw."""
+    """One platoon's panels for the frames ``row``: the road (``road``), the CBF bars
+    (``bars``) and, in an animation, the CBF values over time (``history``). The artists
+    and the time series are made once; :meth:`show` moves the artists, which is what
+    makes a frame cheap to draw."""
 
-    def __init__(self, road, bars, history, first: Scene, lim: Limits, title: str = ""):
+    def __init__(self, road, bars, history, row: list[Scene], lim: Limits, title: str = ""):
         from matplotlib.patches import Rectangle
 
-        self.lim, self.title = lim, title
+        self.row, self.lim, self.title = row, lim, title
+        first = row[0]
         n = len(first.front)
         road.set_xlim(*lim.x)
         road.set_ylim(-1.6, 3.3)
@@ -179,10 +181,12 @@ class View:
             history.set_ylim(*lim.h)
             history.tick_params(labelsize=6)
             history.set_xlabel("t (s)", fontsize=6)
+            self.t = np.array([x.t for x in row])
+            self.h = {name: np.array([x.h[name] for x in row]) for name in first.h}
+            self.acting = np.array([x.layer_acts for x in row])
             self.lines = {name: history.plot([], [], lw=1.1, label=name)[0] for name in first.h}
-            self.faint = {name: history.plot([], [], lw=0.6, alpha=0.25,
-                                             color=line.get_color())[0]
-                          for name, line in self.lines.items()}  # fmt: skip
+            for name, line in self.lines.items():  # the whole series, faint (not moved)
+                history.plot(self.t, self.h[name], lw=0.6, alpha=0.25, color=line.get_color())
             (self.acts,) = history.plot([], [], color=LAYER_COLOR, lw=4,
                                         solid_capstyle="butt", label="layer acts")  # fmt: skip
             self.cursor = history.axvline(lim.t[0], color="0.3", lw=0.6)
@@ -194,11 +198,12 @@ class View:
         out += [self.u_arrow, self.u_head, self.rl_arrow, self.rl_head, self.said, self.head]
         out += list(self.bar_rects or ())
         if self.lines is not None:
-            out += [*self.faint.values(), *self.lines.values(), self.acts, self.cursor]
+            out += [*self.lines.values(), self.acts, self.cursor]
         return out
 
-    def show(self, sc: Scene, row: list[Scene] | None = None, i: int = 0) -> None:
-        """Draw ``sc`` (frame ``i`` of ``row``, whose history the time series show)."""
+    def show(self, i: int) -> None:
+        """Draw frame ``i`` of the row (the time series up to it)."""
+        sc = self.row[i]
         lo, hi = self.lim.x
         # lane marks stand at multiples of LANE_MARK on the road: in the moving frame,
         # where the head (driven ``road`` m) is drawn at front[0], at k L + front[0] - road
@@ -242,16 +247,13 @@ class View:
             for rect, value in zip(self.bar_rects, sc.h.values(), strict=True):
                 rect.set_width(value)
                 rect.set_color("tab:green" if value >= 0 else "tab:red")
-        if self.lines is not None and row is not None:
-            t = np.array([x.t for x in row])
+        if self.lines is not None:
+            t = self.t[: i + 1]
             for name, line in self.lines.items():
-                h = np.array([x.h[name] for x in row])
-                line.set_data(t[: i + 1], h[: i + 1])
-                self.faint[name].set_data(t, h)
-            acts = np.array([x.layer_acts for x in row[: i + 1]])
+                line.set_data(t, self.h[name][: i + 1])
             y0 = self.lim.h[0] + 0.03 * (self.lim.h[1] - self.lim.h[0])
-            self.acts.set_data(t[: i + 1], np.where(acts, y0, np.nan))
-            self.cursor.set_xdata([t[i], t[i]])
+            self.acts.set_data(t, np.where(self.acting[: i + 1], y0, np.nan))
+            self.cursor.set_xdata([t[-1], t[-1]])
 
 
 def _figure(rows: int, width: float = 9.0, row_height: float = 2.6):
@@ -281,7 +283,7 @@ def frame_image(s, v, cav: int, tau: float, *, t=0.0, u=None, title="", width=80
     grid = fig.add_gridspec(1, 2, width_ratios=(4.2, 1), wspace=0.12, left=0.03, right=0.98,
                             top=0.85, bottom=0.25)  # fmt: skip
     road, bars = fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])
-    View(road, bars, None, sc, limits([[sc]]), title).show(sc)
+    View(road, bars, None, [sc], limits([[sc]]), title).show(0)
     fig.canvas.draw()
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
@@ -316,7 +318,7 @@ def render_frames(rows: list[list[Scene]], titles, frames, dpi: int = 80):
     lim = limits(rows)
     fig, axes = _figure(len(rows))
     fig.set_dpi(dpi)
-    views = [View(*ax, r[0], lim, t) for ax, r, t in zip(axes, rows, titles, strict=True)]
+    views = [View(*ax, r, lim, t) for ax, r, t in zip(axes, rows, titles, strict=True)]
     moving = [a for v in views for a in v.artists()]
     for a in moving:
         a.set_animated(True)
@@ -325,9 +327,8 @@ def render_frames(rows: list[list[Scene]], titles, frames, dpi: int = 80):
     background = canvas.copy_from_bbox(fig.bbox)
     for i in frames:
         canvas.restore_region(background)
-        for view, row in zip(views, rows, strict=True):
-            k = min(i, len(row) - 1)
-            view.show(row[k], row, k)
+        for view in views:
+            view.show(min(i, len(view.row) - 1))
         for a in moving:
             fig.draw_artist(a)
         yield np.asarray(canvas.buffer_rgba())[..., :3].copy()
