@@ -133,17 +133,22 @@ def write_config(run_dir, config: TrainConfig, seed: int) -> None:
     atomic_write_text(Path(run_dir) / "config.json", json.dumps(doc, indent=2))
 
 
-def load_run(run_dir, report=print):
-    """``(config, runner)`` from a run directory's config and newest valid checkpoint."""
+def abstract_runner(config: TrainConfig, seed: int):
+    """The structure, shapes and dtypes of ``config``'s runner (nothing is computed)."""
     from jaxplatoon.ppo.train import make_trainer
 
+    init, _ = make_trainer(config)
+    return jax.eval_shape(init, jax.random.key(seed))
+
+
+def load_run(run_dir, report=print):
+    """``(config, runner)`` from a run directory's config and newest valid checkpoint."""
     config, seed = read_config(run_dir)
     root = Path(run_dir) / "checkpoints"
     ckpts = Checkpoints(root, read_only=True) if root.is_dir() else None
     if ckpts is None or not ckpts.steps():
         raise ValueError(f"{run_dir} has no checkpoint yet")
-    init, _ = make_trainer(config)
-    _, runner = ckpts.restore_newest(jax.eval_shape(init, jax.random.key(seed)), report)
+    _, runner = ckpts.restore_newest(abstract_runner(config, seed), report)
     if runner is None:
         raise ValueError(f"{run_dir}: no checkpoint restores")
     return config, runner

@@ -87,10 +87,10 @@ def policy_arrays(parts) -> dict[str, np.ndarray]:
 
 
 def _abstract_parts(config, seed: int):
-    from jaxplatoon.ppo.train import PolicyParts, make_trainer
+    from jaxplatoon.ppo.checkpoint import abstract_runner
+    from jaxplatoon.ppo.train import PolicyParts
 
-    init, _ = make_trainer(config)
-    runner = jax.eval_shape(init, jax.random.key(seed))
+    runner = abstract_runner(config, seed)
     return PolicyParts(runner.agent, runner.si_state)
 
 
