@@ -1,16 +1,19 @@
-"""The hard guarantee at scale: the CAV's CBF against a million adversarial episodes.
+"""The hard guarantee at scale: the CAV's barrier against a million adversarial episodes.
 
 The adversary (:func:`jaxplatoon.falsify.guarantee`) is an evolution strategy that
-minimises the episode's smallest ``h_c = s_c - tau v_c`` over piecewise-constant overrides
-of every HDV and the head in [-6, 6] m/s^2, perturbed initial states, drivers within the
+minimises the episode's smallest CAV barrier ``h_c`` over piecewise-constant overrides of
+every HDV and the head in [-6, 6] m/s^2, perturbed initial states, drivers within the
 heterogeneous ranges, and the CAV's own command ``u_rl`` in [a_min, a_max] (1-s segments
-over the 400-step episode), restarted every 25 generations. The safety layer (IPM, the
-paper's initial gains) filters the command with the oracle estimate (the true HDV
-accelerations); then with the nominal (1, 1, 1) and the learned estimate (trained online
-for ``--si-steps`` steps on 64 platoons) on fewer episodes. Every step is checked: a
-violation is a step with a feasible QP and ``h_c >= -1e-4`` m before it, ``h_c < -1e-4``
-after it. A throughput row first compares one device with the batch split over every
-host device, on the same episodes.
+over the 400-step episode), restarted every 25 generations. The car ahead of the CAV (HDV
+1) is kept within [-b_lead, a_max] (:func:`jaxplatoon.falsify.bounded_lead_space`), the
+robust barrier's one assumption. The safety layer (IPM, the paper's initial gains)
+filters the command with each estimate: the oracle (the true HDV accelerations), the
+nominal (1, 1, 1) model and the learned one (trained online for ``--si-steps`` steps on 64
+platoons). Rows: the robust barrier (b_lead = 5 m/s^2) and the paper's, each with every
+estimate on ``--episodes`` episodes; the robust barrier at b_lead = 6 and 8 and under the
+unbounded adversary (HDV 1 down to -6 m/s^2, beyond its bound) on ``--sweep-episodes``.
+Collisions are counted by who ran into whom (:mod:`jaxplatoon.collisions`). A throughput
+row first compares one device with the batch split over every host device.
 
 Run: ``python benchmarks/guarantee.py [--episodes 1000000]`` (it starts with one host
 device per core). Writes ``results/guarantee.json`` / ``.md`` and the infeasible steps'
@@ -49,87 +52,101 @@ def layers(si_steps: int):
     }
 
 
+COLUMNS = {  # row key -> the guarantee's result key
+    "episodes": "episodes",
+    "episodes_per_s": "episodes_per_s",
+    "steady_episodes_per_s": "steady_episodes_per_s",
+    "wall_s": "seconds",
+    "first_generation_s": "first_generation_seconds",
+    "checked_steps": "checked",
+    "violations": "violations",
+    "started_outside": "started_outside",
+    "infeasible_steps": "infeasible",
+    "infeasible_inside": "infeasible_inside",
+    "episodes_colliding": "collided",
+    "cav_at_fault": "collided_cav_at_fault",
+    "cav_at_fault_inside": "collided_cav_at_fault_inside",
+    "cav_rear_ended": "collided_cav_rear_ended",
+    "other_collisions": "collided_other",
+    "min_h_cav": "min_h_cav",
+    "min_h_cav_checked": "min_h_cav_checked",
+}
+
+
+def runs(args):
+    """``(run, barrier, b_lead, adversary, estimates, episodes)`` of every guarantee row."""
+    every = ("oracle", "nominal", "learned")
+    out = [("guarantee", b, 5.0, "bounded", every, args.episodes) for b in ("robust", "paper")]
+    out += [("b_lead sweep", "robust", b, "bounded", ("oracle",), args.sweep_episodes)
+            for b in (6.0, 8.0)]  # fmt: skip
+    out.append(("beyond the bound", "robust", 5.0, "unbounded", ("oracle",), args.sweep_episodes))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--episodes", type=int, default=10**6, help="with the oracle estimate")
-    ap.add_argument("--other-episodes", type=int, default=10**5, help="nominal and learned")
+    ap.add_argument("--episodes", type=int, default=10**6, help="per barrier and estimate")
+    ap.add_argument("--sweep-episodes", type=int, default=10**5, help="the other rows")
     ap.add_argument("--batch", type=int, default=8192)
     ap.add_argument("--throughput-generations", type=int, default=8)
     ap.add_argument("--si-steps", type=int, default=2000)
     args = ap.parse_args()
-    params = jp.make_params()
-    meta = machine()
-    devices = jax.device_count()
-    rows = []
+    meta, devices, rows, examples = machine(), jax.device_count(), [], {}
     # throughput: the same generations on one device and split over every device
     for split in [False, True] if devices > 1 else [False]:
         r = falsify.guarantee(
-            params, jax.random.key(0), episodes=args.throughput_generations * args.batch,
-            batch=args.batch, split=split,
+            jp.make_params(), jax.random.key(0), batch=args.batch, split=split,
+            episodes=args.throughput_generations * args.batch,
         )  # fmt: skip
-        rows.append(
-            {
-                "run": f"throughput, {devices if split else 1} device(s)",
-                "estimate": "oracle",
-                "episodes": r["episodes"],
-                "episodes_per_s": r["episodes_per_s"],
-                "steady_episodes_per_s": r["steady_episodes_per_s"],
-                "first_generation_s": r["first_generation_seconds"],
-                "wall_s": r["seconds"],
-                "violations": r["violations"],
-            }
-        )
+        row = {"run": f"throughput, {devices if split else 1} device(s)", "barrier": "paper"}
+        rows.append(row | {k: r[COLUMNS[k]] for k in list(COLUMNS)[:5]} | {"estimate": "oracle"})
     print(rows, flush=True)
-    examples = {}
-    for name, layer in layers(args.si_steps).items():
-        episodes = args.episodes if name == "oracle" else args.other_episodes
-        r = falsify.guarantee(
-            params, jax.random.key(1), layer=layer, episodes=episodes, batch=args.batch,
-            split=devices > 1, report=lambda m, name=name: print(f"{name}: {m}", flush=True),
-        )  # fmt: skip
-        examples[name] = {k: r[k] for k in ("infeasible_examples", "violation_examples")}
-        rows.append(
-            {
-                "run": "guarantee",
-                "estimate": name,
-                "episodes": r["episodes"],
-                "episodes_per_s": r["episodes_per_s"],
-                "steady_episodes_per_s": r["steady_episodes_per_s"],
-                "wall_s": r["seconds"],
-                "first_generation_s": r["first_generation_seconds"],
-                "checked_steps": r["checked"],
-                "violations": r["violations"],
-                "infeasible_steps": r["infeasible"],
-                "infeasible_leader_beyond_a_min": r["infeasible_leader_beyond_a_min"],
-                "episodes_with_infeasible": r["episodes_with_infeasible"],
-                "episodes_colliding": r["collided"],
-                "min_h_cav": r["min_h_cav"],
-                "min_h_cav_after_collisions": r["min_h_cav_after_collisions"],
-                "min_h_cav_checked": r["min_h_cav_checked"],
-            }
-        )
+    layer_of = layers(args.si_steps)
+    for run, barrier, b_lead, adversary, estimates, episodes in runs(args):
+        pc = jp.PlatoonConfig(barrier=barrier, b_lead=b_lead)
+        space = falsify.SearchSpace(cav_command=True)
+        space = falsify.bounded_lead_space(pc, space) if adversary == "bounded" else space
+        for name in estimates:
+            tag = f"{barrier}, b_lead {b_lead:g}, {adversary}, {name}"
+            r = falsify.guarantee(
+                jp.make_params(pc), jax.random.key(1), layer=layer_of[name], platoon=pc,
+                space=space, episodes=episodes, batch=args.batch, split=devices > 1,
+                report=lambda m, tag=tag: print(f"{tag}: {m}", flush=True),
+            )  # fmt: skip
+            examples[tag] = {k: r[k] for k in ("infeasible_examples", "violation_examples")}
+            head = {"run": run, "barrier": barrier, "b_lead": b_lead, "adversary": adversary}
+            rows.append(head | {"estimate": name} | {k: r[v] for k, v in COLUMNS.items()})
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "guarantee_examples.json").write_text(json.dumps(examples, indent=1))
-    notes = (
-        f"{args.batch} episodes per generation of 400 steps, n = 5; the safety layer's IPM "
-        f"with the paper's initial gains; {devices} host device(s). violations: steps with "
-        "a feasible QP and h_c >= -1e-4 m before, h_c < -1e-4 m after. infeasible_steps: "
-        "QPs with no action in [a_min, a_max] meeting the hard rows (the layer brakes at "
-        "a_min); infeasible_leader_beyond_a_min: of those, steps where the preceding "
-        "vehicle brakes harder than a_min (an override down to -6 m/s^2). episodes_colliding: "
-        "episodes where some spacing reaches 0. min_h_cav: up to the first collision, "
-        "infeasible steps included (the adversary's objective); min_h_cav_after_collisions: "
-        "over every step, the episode running on through collisions (every step is "
-        "checked); min_h_cav_checked: after checked steps. The "
-        "throughput rows run the same generations on 1 device and split over every device; "
-        "steady_episodes_per_s leaves out the first generation (it compiles)."
+    save(
+        "guarantee",
+        meta,
+        rows,
+        ["run", "barrier", "b_lead", "adversary", "estimate", *COLUMNS],
+        NOTES.format(batch=args.batch, devices=devices),
     )
-    cols = ["run", "estimate", "episodes", "episodes_per_s", "steady_episodes_per_s", "wall_s",
-            "first_generation_s",
-            "checked_steps", "violations", "infeasible_steps", "infeasible_leader_beyond_a_min",
-            "episodes_with_infeasible", "episodes_colliding", "min_h_cav",
-            "min_h_cav_after_collisions", "min_h_cav_checked"]  # fmt: skip
-    save("guarantee", meta, rows, cols, notes)
+
+
+NOTES = (
+    "{batch} episodes per generation of 400 steps, n = 5; the safety layer's IPM with the "
+    "paper's initial gains; {devices} host device(s). adversary: bounded keeps HDV 1 (the "
+    "car ahead of the CAV) within [-b_lead, a_max], unbounded lets it brake to -6 m/s^2 "
+    "like every other vehicle. h_c is the row's barrier (robust: h_r, docs/method.md; "
+    "paper: s_c - tau v_c). violations: steps with a feasible QP and h_c >= -1e-4 m "
+    "before, h_c < -1e-4 m after. started_outside: episodes whose initial state has h_c "
+    "< 0 (the adversary perturbs it by up to 2 m and 2 m/s). infeasible_steps: QPs with "
+    "no action in [a_min, a_max] meeting the hard rows (the layer brakes at a_min); "
+    "infeasible_inside: of those, in episodes that start in the safe set. "
+    "episodes_colliding: some spacing reaches 0; by who ran into whom at the first "
+    "collision (one may be two kinds): cav_at_fault (the CAV into HDV 1; _inside: of the "
+    "episodes that start in the safe set), cav_rear_ended (HDV 3 into the CAV), "
+    "other_collisions (HDV 1 into the head, HDV 4 into HDV 3): the adversary drives the "
+    "head and the followers at up to 6 m/s^2, so those it can always cause. min_h_cav: "
+    "up to the first collision (the adversary's objective); min_h_cav_checked: after "
+    "checked steps. The throughput rows run the same generations on 1 device and split "
+    "over every device; steady_episodes_per_s leaves out the first generation (it "
+    "compiles)."
+)
 
 
 if __name__ == "__main__":

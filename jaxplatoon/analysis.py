@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxplatoon import env as env_lib
-from jaxplatoon.cbf import cbf_values
+from jaxplatoon.barriers import barrier_values
+from jaxplatoon.collisions import first_collision
 from jaxplatoon.rollout import Trajectory, rollout
 from jaxplatoon.scenarios import grid_cell, no_disturbance
 
@@ -30,8 +31,7 @@ def collision_step(traj: Trajectory) -> jax.Array:
 
     Step t moves state t to state t + 1, so a collision at step t shows in ``traj.s[t+1]``.
     """
-    hit = jnp.any(traj.s[1:, 1:] <= 0.0, axis=-1)
-    return jnp.where(jnp.any(hit), jnp.argmax(hit), -1)
+    return first_collision(traj.s)[0]
 
 
 def case_study(
@@ -42,13 +42,16 @@ def case_study(
 
     Returns arrays: ``t`` (T+1,) s; ``s``, ``v`` (T+1, n); ``a`` (T, n); ``u``, ``u_rl``,
     ``u_safe`` (T,) (``u_rl`` is what the policy asked for before the safety layer,
-    ``u_safe = u - u_rl``); ``h_cav`` (T+1,) = s_c - tau v_c; ``h_followers`` (T+1, n_f),
-    the reduced-order ``h_j = s_j - s_c - tau (v_j - v_c)``; ``collision_step`` () and
-    ``cav`` (), the CAV's index.
+    ``u_safe = u - u_rl``); ``h_cav`` (T+1,), the CAV's barrier (``s_c - tau v_c`` for the
+    paper's; :func:`jaxplatoon.barriers.barrier_values`); ``h_followers`` (T+1, n_f), the
+    reduced-order ``h_j = s_j - s_c - tau (v_j - v_c)``; ``collision_step`` (), the first
+    collision's step (-1: none), ``collision_by`` (n,), whose own gaps closed then
+    (:func:`jaxplatoon.collisions.first_collision`), and ``cav`` (), the CAV's index.
     """
     T = params.episode_steps if steps is None else int(steps)
     traj = rollout(policy, key, params, T, state)
-    h_cav, h_f = jax.vmap(lambda s, v: cbf_values(s, v, params.cav, params.tau))(traj.s, traj.v)
+    h_cav, h_f = jax.vmap(lambda s, v: barrier_values(s, v, params))(traj.s, traj.v)
+    step, by = first_collision(traj.s)
     u_safe = traj.extras.get("u_safe", jnp.zeros_like(traj.u))
     return {
         "t": jnp.arange(T + 1) * params.dt,
@@ -60,7 +63,8 @@ def case_study(
         "u_safe": u_safe,
         "h_cav": h_cav,
         "h_followers": h_f,
-        "collision_step": collision_step(traj),
+        "collision_step": step,
+        "collision_by": by,
         "cav": jnp.int32(params.cav),
     }
 
@@ -75,10 +79,14 @@ def safety_region(
     magnitudes=REGION_MAGNITUDES,
     durations=REGION_DURATIONS,
     steps: int | None = None,
+    by_vehicle: bool = False,
 ) -> jax.Array:
     """Boolean map (M, D): the platoon stays collision-free when ``vehicle`` accelerates at
     ``sign * magnitude`` for the first half of a ``duration`` window (then holds its speed;
-    :func:`jaxplatoon.scenarios.grid_cell`), over a ``steps``-step episode.
+    :func:`jaxplatoon.scenarios.grid_cell`), over a ``steps``-step episode. With
+    ``by_vehicle`` instead (M, D, n): whose own gaps closed at each cell's first collision
+    (:func:`jaxplatoon.collisions.first_collision`; all False where it is safe), for the
+    map of each kind (:func:`jaxplatoon.collisions.kinds`).
 
     ``params`` is one scenario (head noise off: :func:`jaxplatoon.env.scenario_params`);
     every cell runs from the same key, so cells differ only in their disturbance.
@@ -93,11 +101,13 @@ def safety_region(
     M, D = jnp.meshgrid(jnp.asarray(magnitudes), jnp.asarray(durations), indexing="ij")
     cells = jax.vmap(lambda m, d: grid_cell(vehicle, m, d, sign, params.dt))(M.ravel(), D.ravel())
 
-    def safe(disturbance):
+    def cell(disturbance):
         traj = rollout(policy, key, params.replace(disturbance=disturbance), T)
-        return collision_step(traj) < 0
+        step, by = first_collision(traj.s)
+        return by if by_vehicle else step < 0
 
-    return jax.vmap(safe)(cells).reshape(M.shape)
+    out = jax.vmap(cell)(cells)
+    return out.reshape(*M.shape, *out.shape[1:])
 
 
 def safe_durations(safe, durations=REGION_DURATIONS) -> np.ndarray:
@@ -120,10 +130,13 @@ def region_summary(safe, durations=REGION_DURATIONS) -> dict:
     }
 
 
-def paper_regions(policy, params, key, *, magnitudes, durations, steps=None) -> jax.Array:
+def paper_regions(
+    policy, params, key, *, magnitudes, durations, steps=None, by_vehicle=False
+) -> jax.Array:
     """The paper's two safety regions (:data:`REGIONS`: HDV 1 brakes, HDV 3 surges) of one
-    policy as one vmapped :func:`safety_region` call: boolean (2, M, D), in REGIONS order.
-    ``params`` are any EnvParams of the platoon; the scenario is set here."""
+    policy as one vmapped :func:`safety_region` call: boolean (2, M, D), in REGIONS order
+    (with ``by_vehicle``, (2, M, D, n): who collided in each cell). ``params`` are any
+    EnvParams of the platoon; the scenario is set here."""
     base = env_lib.scenario_params(params, no_disturbance())  # each cell sets its own
     vehicles = jnp.array([v for v, _ in REGIONS.values()])
     signs = jnp.array([s for _, s in REGIONS.values()])
@@ -138,6 +151,7 @@ def paper_regions(policy, params, key, *, magnitudes, durations, steps=None) -> 
             magnitudes=magnitudes,
             durations=durations,
             steps=steps,
+            by_vehicle=by_vehicle,
         )
 
     return jax.vmap(one)(vehicles, signs)

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from jaxplatoon import process
-from jaxplatoon.config import REWARD_PRESETS
+from jaxplatoon.config import BARRIERS, REWARD_PRESETS
 from jaxplatoon.controllers import BUILTIN, LEARNING_CONTROLLERS
 from jaxplatoon.ppo.config import COUPLINGS, PRESETS, TrainConfig
 from jaxplatoon.safety import FILTER_METHODS
@@ -109,11 +109,31 @@ def _add_config_options(parser) -> None:
         choices=tuple(REWARD_PRESETS),
         help="reward shaping: paper (spec section 3) or authors (their platoon_env.py)",
     )
+    _add_barrier_options(parser)
     parser.add_argument(
         "--tensorboard", action=argparse.BooleanOptionalAction, default=True, help="write "
         "TensorBoard event files beside metrics.jsonl (default where tensorboardX is "
         "installed; view with tensorboard --logdir runs)",
     )  # fmt: skip
+
+
+def _add_barrier_options(parser) -> None:
+    """``--barrier`` and ``--b-lead``: the safety layer's CAV barrier (PlatoonConfig)."""
+    parser.add_argument(
+        "--barrier", choices=BARRIERS, help="the safety layer's CAV barrier: paper (h_c = "
+        "s_c - tau v_c, the default) or robust (to the car ahead braking at up to --b-lead; "
+        "docs/method.md)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--b-lead", type=float, dest="b_lead", help="the braking bound of the car ahead the "
+        "robust barrier assumes, m/s^2 (default 5)",
+    )  # fmt: skip
+
+
+def _with_barrier(platoon, args):
+    """``platoon`` with the ``--barrier`` and ``--b-lead`` given (validated)."""
+    changes = {k: getattr(args, k) for k in ("barrier", "b_lead") if getattr(args, k) is not None}
+    return platoon.replace(**changes) if changes else platoon
 
 
 def _config(args) -> TrainConfig:
@@ -129,6 +149,7 @@ def _config(args) -> TrainConfig:
         platoon = platoon.replace(heterogeneous=True)
     if args.reward is not None:
         platoon = platoon.replace(reward=REWARD_PRESETS[args.reward])
+    platoon = _with_barrier(platoon, args)
     if platoon != cfg.platoon:
         changes["platoon"] = platoon
     return cfg.replace(**changes)
@@ -460,6 +481,7 @@ def _falsify_args(f) -> None:
         "--layer", choices=("oracle", "nominal"), help="put the built-in controller behind "
         "the safety layer with this HDV estimate",
     )  # fmt: skip
+    _add_barrier_options(f)
     f.add_argument("--out", help="output folder (default: the run directory, or "
                    "runs/falsify_<controller> or runs/falsify_pretrained_<name>)")  # fmt: skip
     f.add_argument("--budget", type=int, default=2048, help="episodes per objective and "
@@ -489,12 +511,14 @@ def _falsify(args) -> int:
         if args.layer is not None:
             return _error("--layer applies to a built-in --controller (a run has its own)")
         cfg, policy = _trained(args)
-        platoon, title = cfg.platoon, CONTROLLERS[cfg.controller].label
+        platoon, title = _with_barrier(cfg.platoon, args), CONTROLLERS[cfg.controller].label
+        if platoon.barrier != cfg.platoon.barrier:
+            title += f" with the {platoon.barrier} barrier"
         out = Path(args.out or args.run_dir or f"runs/falsify_pretrained_{args.pretrained}")
     else:
         if args.controller not in BUILTIN:
             return _error(f"unknown controller {args.controller!r}; built-in: {sorted(BUILTIN)}")
-        policy, platoon = args.controller, PlatoonConfig()
+        policy, platoon = args.controller, _with_barrier(PlatoonConfig(), args)
         title = CONTROLLERS[args.controller].label
         if args.layer is not None:
             policy = _layered(args.controller, args.layer, platoon)

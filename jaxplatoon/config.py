@@ -156,6 +156,10 @@ REWARD_PRESETS = {
 # so it needs nothing above it; car_following checks at import that its registry agrees.
 CAR_FOLLOWING = {"ovm": True, "idm": False}
 
+# The CAV barriers of the safety layer (jaxplatoon.barriers.BARRIERS, keyed by these names):
+# the paper's h_c = s_c - tau v_c, and one robust to the car ahead braking at up to b_lead.
+BARRIERS = ("paper", "robust")
+
 
 @dataclass(frozen=True)
 class PlatoonConfig:
@@ -182,6 +186,12 @@ class PlatoonConfig:
     head_noise_std: float = 2.0  # m/s^2, std of the head's random-walk acceleration
     init_noise: float = 0.0  # std of the initial spacing (m) and speed (m/s) perturbation
     reward: RewardConfig = field(default_factory=RewardConfig)
+    # The safety layer's CAV barrier (one of BARRIERS; files written before the field
+    # existed used the paper's), the braking bound of the car ahead the robust barrier
+    # assumes (m/s^2) and the gap it keeps at standstill (m)
+    barrier: str = field(default="paper", metadata={"optional": True})
+    b_lead: float = field(default=5.0, metadata={"optional": True})
+    standstill_gap: float = field(default=2.0, metadata={"optional": True})
 
     def __post_init__(self):
         _finite(self)
@@ -215,6 +225,20 @@ class PlatoonConfig:
         require(self.head_noise_std >= 0, self, "head_noise_std", ">= 0")
         require(self.init_noise >= 0, self, "init_noise", ">= 0")
         require(self.v_star <= self.ovm.v_max, self, "v_star", f"<= ovm.v_max = {self.ovm.v_max}")
+        require(self.barrier in BARRIERS, self, "barrier", f"one of {BARRIERS}")
+        require(self.b_lead > 0, self, "b_lead", "> 0 (m/s^2, the car ahead's braking bound)")
+        require(self.standstill_gap > 0, self, "standstill_gap", "> 0 (m)")
+        if self.barrier == "robust":
+            from jaxplatoon.barriers import equilibrium_margin
+
+            margin = equilibrium_margin(self)
+            require(
+                margin > 0,
+                self,
+                "b_lead",
+                f"small enough that the equilibrium ({self.s_star:g} m, {self.v_star:g} m/s) "
+                f"lies in the robust barrier's safe set (there h_r = {margin:.3g} m)",
+            )
 
     def replace(self, **changes) -> PlatoonConfig:
         """A copy with ``changes`` applied (and validated)."""

@@ -46,6 +46,8 @@ class EnvParams:
     a_min: jax.Array
     a_max: jax.Array
     tau: jax.Array
+    b_lead: jax.Array  # m/s^2, the car ahead's braking bound of the robust barrier
+    standstill_gap: jax.Array  # m, the robust barrier's gap at standstill
     v_max_head: jax.Array
     head_noise_std: jax.Array
     init_noise: jax.Array
@@ -56,6 +58,7 @@ class EnvParams:
     cav: int = struct.field(pytree_node=False, default=2)
     episode_steps: int = struct.field(pytree_node=False, default=400)
     model: str = struct.field(pytree_node=False, default="ovm")
+    barrier: str = struct.field(pytree_node=False, default="paper")  # jaxplatoon.barriers
 
 
 @struct.dataclass
@@ -101,6 +104,8 @@ def make_params(
         a_min=_f32(config.a_min),
         a_max=_f32(config.a_max),
         tau=_f32(config.tau),
+        b_lead=_f32(config.b_lead),
+        standstill_gap=_f32(config.standstill_gap),
         v_max_head=_f32(config.v_max_head),
         head_noise_std=_f32(config.head_noise_std),
         init_noise=_f32(config.init_noise),
@@ -111,6 +116,7 @@ def make_params(
         cav=config.cav,
         episode_steps=config.episode_steps,
         model=config.model,
+        barrier=config.barrier,
     )
 
 
@@ -225,18 +231,21 @@ def true_accelerations(state: EnvState, params: EnvParams) -> jax.Array:
 def step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
     """One step without auto-reset. ``info`` holds the reward terms, the accelerations and
     ``collided`` (any spacing <= 0; ``terminated`` too unless the reward config says
-    ``terminate_on_collision=False``)."""
+    ``terminate_on_collision=False``) with ``collided_by`` (n,), the vehicles whose own
+    gaps are closed (:mod:`jaxplatoon.collisions`)."""
     next_state, a = transition(state, action, head_acceleration(key, params), params)
     s = next_state.s
     terms = reward_terms(next_state, params)
-    collided = jnp.any(s[1:] <= 0.0)
+    collided_by = jnp.concatenate([jnp.zeros((1,), bool), s[1:] <= 0.0])  # own gap closed
+    collided = jnp.any(collided_by)
     # with RewardConfig.terminate_on_collision=False (the authors' protocol) the episode runs
     # on to the time limit after a collision; ``info["collided"]`` still reports it
     terminated = collided if params.reward.terminate_on_collision else jnp.bool_(False)
     truncated = (next_state.t >= params.episode_steps) & ~terminated
     collision = jnp.where(collided, -params.reward.collision_penalty, 0.0)
     reward = terms["stability"] + terms["efficiency"] + terms["safety"] + collision
-    info = dict(terms, collision=collision, collided=collided, accel=a, u=a[params.cav])
+    info = dict(terms, collision=collision, collided=collided, collided_by=collided_by)
+    info.update(accel=a, u=a[params.cav])
     return observation(next_state, params), next_state, reward, terminated, truncated, info
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxplatoon import env
+from jaxplatoon import collisions, env
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.io import markdown_table
 from jaxplatoon.rollout import simulate
@@ -51,6 +51,7 @@ def evaluate_controllers(
         res["training scenario"] = {
             "mean_return": float(m["return"].mean()),
             "collision_rate": float(m["collision"].mean()),
+            **{f"{k}_rate": float(m[f"collision_{k}"].mean()) for k in collisions.KINDS},
             "mean_headway": float(m["mean_headway"].mean()),
             "string_stability": float(m["string_stability"].mean()),
         }
@@ -66,6 +67,8 @@ def evaluate_controllers(
         for i, sname in enumerate(scenarios):
             res[sname] = {
                 "collision": bool(m["collision"][i]),
+                "collided": collisions.describe(m["collision_by"][i], platoon.cav),
+                **{k: bool(m[f"collision_{k}"][i]) for k in collisions.KINDS},
                 "min_spacing": [round(float(x), 3) for x in m["min_spacing"][i]],
                 "min_h_cav": float(m["min_h_cav"][i]),
                 "return": float(m["return"][i]),
@@ -87,6 +90,9 @@ def eval_markdown(ev: dict) -> str:
             name,
             f"{r['mean_return']:.1f}",
             f"{r['collision_rate']:.3f}",
+            " / ".join(f"{r[f'{k}_rate']:.3f}" for k in collisions.KINDS)
+            if "other_rate" in r
+            else "-",
             f"{r['mean_headway']:.2f}",
             f"{r['string_stability']:.3f}",
             f"{r['mean_abs_u_safe']:.3f}" if "mean_abs_u_safe" in r else "-",
@@ -105,6 +111,7 @@ def eval_markdown(ev: dict) -> str:
                 "controller",
                 "mean return",
                 "collision rate",
+                "CAV at fault / rear-ended / other",
                 "mean CAV headway (s)",
                 "string-stability ratio",
                 "mean \\|u - mu\\| (m/s^2)",
@@ -119,6 +126,7 @@ def eval_markdown(ev: dict) -> str:
             [
                 name,
                 r["collision"],
+                r.get("collided") or "-",
                 r["min_spacing"],
                 f"{r['min_h_cav']:.3f}",
                 r["infeasible"],
@@ -134,6 +142,7 @@ def eval_markdown(ev: dict) -> str:
                 [
                     "controller",
                     "collision",
+                    "who ran into whom",
                     "min spacing (veh 1..n-1, m)",
                     "min h_c (m)",
                     "infeasible QPs",

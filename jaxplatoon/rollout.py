@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxplatoon import env as env_lib
+from jaxplatoon.barriers import barrier
+from jaxplatoon.collisions import first_collision, kinds
 from jaxplatoon.controllers import as_policy
 
 
@@ -30,10 +32,14 @@ H_TOL = 1e-4  # m, the tolerance below zero before h counts as negative
 def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
     """Per-rollout safety, efficiency and stability metrics of one (unbatched) trajectory.
 
-    - ``collision``: any spacing <= 0;
+    - ``collision``: any spacing <= 0; ``collision_by`` (n,): whose own gaps closed at the
+      first collision, and ``collision_cav_at_fault``, ``collision_cav_rear_ended``,
+      ``collision_other`` its kinds (:mod:`jaxplatoon.collisions`);
     - ``min_spacing``: per vehicle 1..n-1, (n-1,);
-    - ``min_h_cav``: min of ``s_c - tau v_c``; ``min_h_followers``: min of ``s_j - tau v_j``;
-    - ``steps_h_negative``: steps with ``s_c - tau v_c < -H_TOL`` (``H_TOL`` = 1e-4 m: float32
+    - ``min_h_cav``: min of the CAV's barrier ``h_c`` (the paper's ``s_c - tau v_c``, or
+      the one ``params.barrier`` names: :mod:`jaxplatoon.barriers`); ``min_h_followers``:
+      min of ``s_j - tau v_j``;
+    - ``steps_h_negative``: steps with ``h_c < -H_TOL`` (``H_TOL`` = 1e-4 m: float32
       round-off on a CBF held at its boundary, about 1e-6 m, is not a violation);
     - ``mean_headway``: mean of ``s_c / v_c`` over steps with ``v_c > 0.1`` m/s;
     - ``string_stability``: head-to-tail ratio of velocity-deviation energy,
@@ -45,14 +51,17 @@ def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
     """
     c, tau = params.cav, params.tau
     s, v = traj.s[1:], traj.v[1:]
-    h_c = s[:, c] - tau * v[:, c]
+    h_c = jax.vmap(barrier(params).h_cav, in_axes=(0, 0, None))(s, v, params)
     h_f = s[:, c + 1 :] - tau * v[:, c + 1 :]
+    _, by = first_collision(traj.s)
     moving = v[:, c] > 0.1
     headway = jnp.where(moving, s[:, c] / jnp.where(moving, v[:, c], 1.0), 0.0)
     dev_tail = jnp.sum((traj.v[:, -1] - params.v_star) ** 2)
     dev_head = jnp.max(jnp.sum((traj.v[:, :c] - params.v_star) ** 2, axis=0))
     out = {
         "collision": jnp.any(s[:, 1:] <= 0.0),
+        "collision_by": by,
+        **{f"collision_{k}": x for k, x in kinds(by, c).items()},
         "min_spacing": jnp.min(traj.s[:, 1:], axis=0),
         "min_h_cav": jnp.min(h_c),
         "min_h_followers": jnp.min(h_f, axis=0),

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxplatoon import cbf
+from jaxplatoon import barriers, cbf
 from jaxplatoon.qp import arrow, solve_qp
 
 
@@ -87,7 +87,8 @@ def safety_filter(
       state: :class:`~jaxplatoon.env.EnvState` (only ``s`` and ``v`` are read).
       f_hat: estimated accelerations of the HDVs, (n,) (entries cav-1 and cav+1.. read).
       k: :class:`~jaxplatoon.cbf.CBFGains` (use :func:`jaxplatoon.cbf.gains` on theta_cbf).
-      params: :class:`~jaxplatoon.env.EnvParams` (cav, tau, a_min, a_max).
+      params: :class:`~jaxplatoon.env.EnvParams` (cav, tau, a_min, a_max, and the CAV
+        barrier of :data:`jaxplatoon.barriers.BARRIERS` it names, with its b_lead).
       method: "ipm" (default: the structured interior-point method of
         :mod:`jaxplatoon.qp.arrow` on the arrowhead form of the QP), "qpax" (the dense QP
         through ``qpax``) or "exact" (the structured closed form): a name of
@@ -127,17 +128,7 @@ def safety_filter(
     inputs += (jnp.asarray(f_hat, dtype),)
     invalid = ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in inputs]))
     u_rl, s, v, f_hat = (jnp.where(jnp.isfinite(x), x, 0.0) for x in inputs)
-    terms = cbf.cbf_terms(
-        s,
-        v,
-        f_hat,
-        k,
-        params.cav,
-        params.tau,
-        params.a_min,
-        params.a_max,
-        followers,
-    )
+    terms = barriers.barrier(params).terms(s, v, f_hat, k, params, followers)
     safe_terms, infeasible = cbf.feasible_surrogate(terms)
     infeasible = infeasible | invalid
     nf = safe_terms.c_followers.shape[-1]
@@ -241,7 +232,7 @@ def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None, slack_weigh
     u = jnp.where(invalid, params.a_min, u)
     u_exec = jnp.clip(u, params.a_min, params.a_max)
     nf = params.n - 1 - params.cav
-    h_cav, h_f = cbf.cbf_values(state.s, state.v, params.cav, params.tau)
+    h_cav, h_f = barriers.barrier_values(state.s, state.v, params)
     # no CBF or feasibility rows; the actuator rows' margins are how far u lies inside
     box = jnp.stack([params.a_max - u, u - params.a_min]).astype(u.dtype)
     info = SafetyInfo(

@@ -105,6 +105,43 @@ def test_the_cav_cbf_holds_against_the_adversary():
     )
 
 
+def test_robust_guarantee_holds_where_the_paper_barrier_fails_under_the_same_adversary():
+    """The robust barrier against the adversary that keeps HDV 1 within [-b_lead, a_max]
+    (everything else, the CAV's command included, adversarial): no infeasible step, no
+    step leaving the safe set and no CAV-at-fault collision, while the adversary causes
+    collisions it may (the followers into the CAV, HDV 1 into the head). The paper's
+    barrier under the same adversary has infeasible steps."""
+    out = {}
+    for barrier in ("robust", "paper"):
+        pc = jp.PlatoonConfig(barrier=barrier, b_lead=5.0)
+        space = falsify.bounded_lead_space(pc)
+        assert space.lead_accel == (-5.0, 5.0) and space.accel == (-6.0, 6.0)
+        out[barrier] = falsify.guarantee(
+            jp.make_params(pc), jax.random.key(0), platoon=pc, space=space, episodes=1024,
+            batch=512, steps=150,
+        )  # fmt: skip
+    r = out["robust"]
+    assert r["barrier"] == "robust" and r["started_outside"] == 0
+    assert r["infeasible"] == 0 and r["violations"] == 0 and r["collided_cav_at_fault"] == 0
+    assert r["checked"] == 1024 * 150 and r["min_h_cav_checked"] >= -1e-4
+    assert r["collided_cav_rear_ended"] + r["collided_other"] > 0  # the adversary is not idle
+    assert r["min_h_cav"] < 1.0  # it drives h_r towards the boundary
+    assert out["paper"]["infeasible"] > 0
+
+
+def test_a_bounded_lead_bounds_only_the_car_ahead_of_the_cav():
+    pc = jp.PlatoonConfig()
+    prob = falsify.problem("zero", PARAMS, pc, falsify.SearchSpace(lead_accel=(-5.0, 5.0)))
+    lay = prob.lay
+    a, b = lay.parts["accel"]
+    lo = lay.lo[a:b].reshape(len(lay.vehicles), lay.segments)
+    assert lay.vehicles == (0, 1, 3, 4)
+    np.testing.assert_array_equal(lo[:, 0], [-6.0, -5.0, -6.0, -6.0])
+    for bad in ((1.0, 1.0), (float("nan"), 1.0)):
+        with pytest.raises(ValueError, match="lead_accel"):
+            falsify.SearchSpace(lead_accel=bad)
+
+
 def test_cli_falsify_writes_its_report(tmp_path, capsys):
     out = tmp_path / "f"
     argv = ["falsify", "--controller", "zero", "--budget", "64", "--min-norm-budget", "32"]

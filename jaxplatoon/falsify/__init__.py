@@ -38,7 +38,7 @@ The package: :mod:`~jaxplatoon.falsify.space` (the search space and objectives),
 :mod:`~jaxplatoon.falsify.report` (one controller's report).
 """
 
-from jaxplatoon.falsify.guarantee import guarantee, oracle_layer
+from jaxplatoon.falsify.guarantee import bounded_lead_space, guarantee, oracle_layer
 from jaxplatoon.falsify.min_norm import Collision, min_norm
 from jaxplatoon.falsify.report import (
     MIN_NORM_WINDOW_S,
@@ -82,6 +82,7 @@ from jaxplatoon.falsify.space import (
 
 __all__ = [
     "MIN_NORM_WINDOW_S", "NORMS", "SEARCH", "SEARCHERS", "Collision", "Found", "Layout",
+    "bounded_lead_space",
     "Problem", "SearchSpace", "Task", "command_policy", "decode", "describe_point",
     "es_search", "falsify", "gradient_search", "guarantee", "layout", "markdown", "min_norm",
     "norms_of", "objective", "objectives", "oracle_layer", "overrides", "problem", "project",

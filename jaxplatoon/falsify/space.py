@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxplatoon import env as env_lib
+from jaxplatoon.barriers import barrier
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.scenarios import Profile
 
@@ -27,6 +28,9 @@ class SearchSpace:
     - ``segment_s``: the profile's segment length (s); ``window_s``: how long the
       overrides last (default: the whole episode), after which HDVs follow their model;
     - ``accel``: bounds of the override accelerations (m/s^2, unclipped by the dynamics);
+      ``lead_accel``: other bounds for the car ahead of the CAV (None: ``accel``), e.g.
+      ``(-b_lead, a_max)``, the robust barrier's assumption
+      (:mod:`jaxplatoon.barriers`);
     - ``init_spacing`` (m), ``init_speed`` (m/s): bounds of the initial perturbations of
       every spacing and speed (0: the equilibrium);
     - ``drivers``: the HDVs' OVM alpha, beta and s_go within the platoon config's
@@ -38,6 +42,7 @@ class SearchSpace:
     segment_s: float = 1.0
     window_s: float | None = None
     accel: tuple[float, float] = (-6.0, 6.0)
+    lead_accel: tuple[float, float] | None = None
     init_spacing: float = 2.0
     init_speed: float = 2.0
     drivers: bool = True
@@ -50,9 +55,13 @@ class SearchSpace:
             raise ValueError(
                 f"SearchSpace.window_s must be >= segment_s = {self.segment_s}, got {self.window_s}"
             )
-        lo, hi = self.accel
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise ValueError(f"SearchSpace.accel must be finite bounds lo < hi, got {self.accel}")
+        for name in ("accel", "lead_accel"):
+            bounds = getattr(self, name)
+            if name == "lead_accel" and bounds is None:
+                continue
+            lo, hi = bounds
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"SearchSpace.{name} must be finite bounds lo < hi, got {bounds}")
         for name in ("init_spacing", "init_speed"):
             x = getattr(self, name)
             if not (math.isfinite(x) and x >= 0):
@@ -90,7 +99,9 @@ def layout(space: SearchSpace, params: env_lib.EnvParams, platoon: PlatoonConfig
     seg = max(1, round(space.segment_s / dt))
     window = params.episode_steps * dt if space.window_s is None else space.window_s
     K = max(1, math.ceil(round(window / dt) / seg))
-    pieces = [("accel", len(vehicles) * K, *space.accel)]
+    lead = space.accel if space.lead_accel is None else space.lead_accel
+    bounds = np.asarray([lead if i == c - 1 else space.accel for i in vehicles], np.float32)
+    pieces = [("accel", len(vehicles) * K, *np.repeat(bounds, K, axis=0).T)]
     if space.init_spacing > 0:
         pieces.append(("ds", n - 1, -space.init_spacing, space.init_spacing))
     if space.init_speed > 0:
@@ -102,8 +113,8 @@ def layout(space: SearchSpace, params: env_lib.EnvParams, platoon: PlatoonConfig
     parts, lo, hi, at = {}, [], [], 0
     for name, size, a, b in pieces:
         parts[name] = (at, at + size)
-        lo.append(np.full(size, a, np.float32))
-        hi.append(np.full(size, b, np.float32))
+        lo.append(np.broadcast_to(np.float32(a), (size,)))
+        hi.append(np.broadcast_to(np.float32(b), (size,)))
         at += size
     return Layout(vehicles, K, seg, np.concatenate(lo), np.concatenate(hi), parts)
 
@@ -235,7 +246,8 @@ def series(traj, params) -> tuple[jax.Array, jax.Array]:
     s, v = traj.s[1:], traj.v[1:]
     hit = jnp.any(s[:, 1:] <= 0.0, axis=-1)
     after = jnp.cumsum(hit) - hit > 0  # a collision at an earlier step
-    h = jnp.where(after, jnp.inf, s[:, params.cav] - params.tau * v[:, params.cav])
+    h_c = jax.vmap(barrier(params).h_cav, in_axes=(0, 0, None))(s, v, params)
+    h = jnp.where(after, jnp.inf, h_c)
     return h, jnp.where(after[:, None], jnp.inf, s)
 
 

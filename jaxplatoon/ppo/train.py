@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import optax
 
 from jaxplatoon import env, safety, si
+from jaxplatoon.collisions import kinds
 from jaxplatoon.ppo.config import COUPLINGS, TrainConfig
 from jaxplatoon.ppo.losses import gae, ppo_loss
 from jaxplatoon.ppo.networks import Actor, Critic
@@ -56,6 +57,7 @@ class Transition(NamedTuple):
     mean_correction: jax.Array  # mu_s - mu, the layer's correction of the actor's mean
     active: jax.Array  # (n_f + 4,) bool: rows binding in the executed pass (row_names order)
     collided: jax.Array  # a collision began on this step (terminated or not)
+    collided_by: jax.Array  # (n,) bool: whose own gaps closed in it (jaxplatoon.collisions)
 
 
 class RunnerState(NamedTuple):
@@ -418,6 +420,7 @@ def env_step(
         mean_correction=mean_corr,
         active=active,
         collided=info["collided"] & ~was_collided,
+        collided_by=info["collided_by"] & ~was_collided[:, None],
     )
     runner = runner._replace(
         env_state=nxt, obs=obs, si_state=si_state, ep_return=jnp.where(done, 0.0, ep_return)
@@ -554,6 +557,10 @@ def update_metrics(c: Components, runner: RunnerState, traj: Transition, aux, ag
         "mean_return": jnp.sum(traj.episode_return) / jnp.maximum(n_done, 1),
         "mean_step_reward": jnp.mean(traj.raw_reward),
         "collisions": jnp.sum(traj.collided),
+        **{
+            f"collisions_{k}": jnp.sum(x)
+            for k, x in kinds(traj.collided_by, c.config.platoon.cav).items()
+        },
         "infeasible": jnp.sum(traj.infeasible),
         "min_h_cav": jnp.min(traj.h_cav),
         **diagnostics(c, traj, agent),

@@ -1,0 +1,167 @@
+"""The CAV barriers of the safety layer: the paper's, and one robust to the car ahead.
+
+A barrier turns one platoon state into the QP's :class:`~jaxplatoon.cbf.CBFTerms`; the
+layer's rows, solvers and fallback are the same for every barrier. :data:`BARRIERS` is the
+table, chosen by ``PlatoonConfig.barrier`` (``EnvParams.barrier``):
+
+- ``"paper"``: ``h_c = s_c - tau v_c`` with the feasibility row driven by the estimated
+  acceleration of the car ahead (:func:`jaxplatoon.cbf.cbf_terms`).
+- ``"robust"``: a discrete-time barrier that needs no estimate of the car ahead, only its
+  stated braking bound ``b_lead`` (m/s^2). With the exact braking distance of this
+  simulator's explicit-Euler update (the speed floor at 0),
+  ``D_b(v) = dt sum_{k>=0} max(0, v - k dt b)``, the CAV's braking ``B = min(-a_min,
+  b_lead)`` and a standstill gap ``d0``, the safe set is ``h_r >= 0`` with
+
+      h_r = min(s_c, s_c + D_{b_lead}(v_{c-1}) - D_B(v_c)) - d0,
+
+  the smallest gap ahead of the CAV, less ``d0``, if from now on the car ahead brakes at
+  ``b_lead`` and the CAV at ``B``. The rows ask that the next state keep
+  ``h_r(x') >= (1 - gamma) h_r(x)`` (CAV row, ``gamma = k_cav dt``) and ``h_r(x') >= 0``
+  (feasibility row) for *every* acceleration of the car ahead in ``[-b_lead, inf)``; both
+  are upper bounds on u in closed form (:func:`robust_terms`). From any state with
+  ``h_r >= 0``, braking at ``a_min`` meets both, and the state stays in the safe set:
+  the proof is in ``docs/method.md`` ("A barrier robust to the car ahead").
+
+The follower rows are the paper's in both (soft, with slacks, driven by ``F_hat_j``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from jaxplatoon import cbf
+from jaxplatoon.config import BARRIERS as BARRIER_NAMES
+
+# m/s^2: a robust bound within this of a_min is a_min. At the safe set's boundary braking
+# at a_min meets the rows exactly (the bound equals a_min); float32 round-off of bounds
+# built from speeds of ~30 m/s divided by dt is ~1e-5 m/s^2.
+ROUND_OFF = 1e-3
+
+
+def braking_distance(v, decel, dt):
+    """The distance a vehicle at speed ``v`` covers while braking at ``decel`` under this
+    simulator's update (``x += dt v``, then ``v = max(0, v - dt decel)``) until it stops:
+    ``D(v) = dt sum_{k>=0} max(0, v - k dt decel)``, in closed form
+    ``dt^2 decel (n + 1)(x - n/2)`` with ``x = v / (dt decel)``, ``n = floor(x)``.
+
+    Continuous, piecewise linear and increasing in ``v >= 0`` (slope ``dt (n + 1)``), so
+    convex; ``v^2 / (2 decel) + v dt / 2 <= D(v) <= that + dt^2 decel / 8``.
+    """
+    x = jnp.maximum(v, 0.0) / (dt * decel)
+    n = jnp.floor(x)
+    return dt * dt * decel * (n + 1.0) * (x - 0.5 * n)
+
+
+def max_speed_for(distance, decel, dt):
+    """The largest speed ``v >= 0`` with ``braking_distance(v) <= distance`` (for
+    ``distance >= 0``): ``D`` is the maximum of its pieces' lines ``L_n``, so its inverse
+    is the minimum of theirs, ``x = r / (n + 1) + n / 2`` with ``r = distance / (dt^2
+    decel)``. The minimum is taken over the piece the square root points at and its two
+    neighbours, so round-off in that piece's index cannot raise the answer."""
+    r = jnp.maximum(distance, 0.0) / (dt * dt * decel)
+    n0 = jnp.floor(0.5 * (jnp.sqrt(1.0 + 8.0 * r) - 1.0))
+    pieces = jnp.maximum(n0 + jnp.arange(-1.0, 2.0), 0.0)
+    x = jnp.min(r / (pieces + 1.0) + 0.5 * pieces)
+    return x * dt * decel
+
+
+def cav_braking(a_min, b_lead):
+    """``B = min(-a_min, b_lead)``: the CAV's braking the robust barrier plans with (no
+    harder than the car ahead's bound, so the gap's minimum is at the start or the end)."""
+    return jnp.minimum(-a_min, b_lead)
+
+
+def robust_h(s, v, params):
+    """``h_r`` of the CAV (m) at spacings ``s`` and speeds ``v`` (n,)."""
+    c, dt = params.cav, params.dt
+    B = cav_braking(params.a_min, params.b_lead)
+    end = s[c] + braking_distance(v[c - 1], params.b_lead, dt) - braking_distance(v[c], B, dt)
+    return jnp.minimum(s[c], end) - params.standstill_gap
+
+
+def _speed_bound(budget, v_c, B, params):
+    """The bound on u from ``D_B(v_c') <= budget`` with ``v_c' = max(0, v_c + dt u)``;
+    below ``a_min`` (infeasible) when ``budget < 0``, where no speed is small enough."""
+    dt, a_min = params.dt, params.a_min
+    ub = (max_speed_for(budget, B, dt) - v_c) / dt
+    ub = jnp.where((ub < a_min) & (ub >= a_min - ROUND_OFF), a_min, ub)
+    return jnp.where(budget >= 0.0, ub, a_min + budget / (dt * dt))
+
+
+def robust_terms(s, v, f_hat, k: cbf.CBFGains, params, followers: bool = True) -> cbf.CBFTerms:
+    """The QP terms of the robust barrier: the paper's follower rows
+    (:func:`jaxplatoon.cbf.cbf_terms`), with the CAV and feasibility rows
+
+        u <= (V(R_gamma) - v_c) / dt,  R_gamma = s_c' - d0 - (1 - gamma) h_r + D_b(v_l^-),
+
+    ``V = max_speed_for(., B)``, ``s_c' = s_c + dt (v_{c-1} - v_c)`` (the next gap, which u
+    cannot change), ``v_l^- = max(0, v_{c-1} - dt b_lead)`` (the slowest next speed of the
+    car ahead), ``gamma = k_cav dt`` for the CAV row and 1 for the feasibility row."""
+    t = paper_terms(s, v, f_hat, k, params, followers)
+    c, dt, b = params.cav, params.dt, params.b_lead
+    B = cav_braking(params.a_min, b)
+    h = robust_h(s, v, params)
+    v_lead_min = jnp.maximum(v[c - 1] - dt * b, 0.0)
+    budget = s[c] + dt * (v[c - 1] - v[c]) - params.standstill_gap
+    budget = budget + braking_distance(v_lead_min, b, dt)
+    gamma = k.k_cav * dt
+    return t._replace(
+        h_cav=h,
+        ub_cbf=_speed_bound(budget - (1.0 - gamma) * h, v[c], B, params),
+        ub_feas=_speed_bound(budget, v[c], B, params),
+    )
+
+
+def paper_terms(s, v, f_hat, k: cbf.CBFGains, params, followers: bool = True) -> cbf.CBFTerms:
+    """The paper's terms (:func:`jaxplatoon.cbf.cbf_terms`) from EnvParams."""
+    c = params.cav
+    return cbf.cbf_terms(s, v, f_hat, k, c, params.tau, params.a_min, params.a_max, followers)
+
+
+def paper_h(s, v, params):
+    """The paper's ``h_c = s_c - tau v_c`` (m)."""
+    return s[params.cav] - params.tau * v[params.cav]
+
+
+class Barrier(NamedTuple):
+    """A row of :data:`BARRIERS`: its QP terms and its CAV barrier value."""
+
+    terms: object  # (s, v, f_hat, gains, params, followers) -> CBFTerms
+    h_cav: object  # (s, v, params) -> h_c (m)
+    label: str
+
+
+BARRIERS = {
+    "paper": Barrier(paper_terms, paper_h, "paper: h_c = s_c - tau v_c"),
+    "robust": Barrier(robust_terms, robust_h, "robust to the car ahead braking at b_lead"),
+}
+if tuple(BARRIERS) != BARRIER_NAMES:  # the config names them; the two must agree
+    raise ImportError(f"barriers {tuple(BARRIERS)} differ from config.BARRIERS {BARRIER_NAMES}")
+
+
+def barrier(params) -> Barrier:
+    """The barrier ``params.barrier`` names."""
+    return BARRIERS[params.barrier]
+
+
+def barrier_values(s, v, params):
+    """The CBF values at one state: ``(h_c, h_followers (n_f,))`` in m, ``h_c`` the chosen
+    barrier's and the followers' the paper's reduced-order ``h_j``."""
+    _, h_f = cbf.cbf_values(s, v, params.cav, params.tau)
+    return barrier(params).h_cav(s, v, params), h_f
+
+
+def equilibrium_margin(platoon) -> float:
+    """``h_r`` (m) at the platoon's equilibrium, every spacing ``s_star`` and speed
+    ``v_star``: where it is not positive, the robust barrier's safe set leaves out the
+    state every episode starts from."""
+    import jax
+
+    from jaxplatoon.env import equilibrium, make_params
+
+    with jax.ensure_compile_time_eval():  # a config may be built inside a trace
+        p = make_params(platoon.replace(barrier="paper", heterogeneous=False))
+        eq = equilibrium(p)
+        return float(robust_h(eq.s, eq.v, p))
