@@ -9,9 +9,10 @@ over the 400-step episode), restarted every 25 generations. The car ahead of the
 robust barrier's one assumption. The safety layer (IPM, the paper's initial gains)
 filters the command with each estimate: the oracle (the true HDV accelerations), the
 nominal (1, 1, 1) model and the learned one (trained online for ``--si-steps`` steps on 64
-platoons). Rows: the robust barrier (b_lead = 5 m/s^2) and the paper's, each with every
-estimate on ``--episodes`` episodes; the robust barrier at b_lead = 6 and 8 and under the
-unbounded adversary (HDV 1 down to -6 m/s^2, beyond its bound) on ``--sweep-episodes``.
+platoons). Rows: the robust barrier (b_lead = 5 m/s^2) with every estimate on
+``--episodes`` episodes; on ``--sweep-episodes`` each: the paper's barrier with every
+estimate under the same adversary, the robust barrier at b_lead = 6 and 8, and under the
+unbounded adversary (HDV 1 down to -6 m/s^2, beyond its bound).
 Collisions are counted by who ran into whom (:mod:`jaxplatoon.collisions`). A throughput
 row first compares one device with the batch split over every host device.
 
@@ -76,7 +77,8 @@ COLUMNS = {  # row key -> the guarantee's result key
 def runs(args):
     """``(run, barrier, b_lead, adversary, estimates, episodes)`` of every guarantee row."""
     every = ("oracle", "nominal", "learned")
-    out = [("guarantee", b, 5.0, "bounded", every, args.episodes) for b in ("robust", "paper")]
+    out = [("guarantee", "robust", 5.0, "bounded", every, args.episodes)]
+    out.append(("the paper's barrier", "paper", 5.0, "bounded", every, args.sweep_episodes))
     out += [("b_lead sweep", "robust", b, "bounded", ("oracle",), args.sweep_episodes)
             for b in (6.0, 8.0)]  # fmt: skip
     out.append(("beyond the bound", "robust", 5.0, "unbounded", ("oracle",), args.sweep_episodes))
@@ -85,7 +87,7 @@ def runs(args):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--episodes", type=int, default=10**6, help="per barrier and estimate")
+    ap.add_argument("--episodes", type=int, default=10**6, help="robust, per estimate")
     ap.add_argument("--sweep-episodes", type=int, default=10**5, help="the other rows")
     ap.add_argument("--batch", type=int, default=8192)
     ap.add_argument("--throughput-generations", type=int, default=8)

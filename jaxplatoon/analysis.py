@@ -69,6 +69,30 @@ def case_study(
     }
 
 
+STATE_SERIES = ("t", "s", "v", "h_cav", "h_followers")  # (T+1, ...): one entry per state
+ACTION_SERIES = ("a", "u", "u_rl", "u_safe")  # (T, ...): one entry per step
+
+
+def until_collision(study: dict) -> dict:
+    """One :func:`case_study` (no batch axis) as NumPy arrays that end at its first
+    collision: the states up to the one where a gap closed, the steps up to the one that
+    closed it, and ``"collided"``, who ran into whom (None: no collision; then nothing is
+    cut). What the simulator does after a collision (vehicles passing through each
+    other) is not drawn."""
+    from jaxplatoon.collisions import describe
+
+    out = {k: np.asarray(v) for k, v in study.items()}
+    step = int(out["collision_step"])
+    cav = int(out["cav"])
+    out["collided"] = describe(out["collision_by"], cav) if "collision_by" in out else None
+    if step >= 0:
+        for k in STATE_SERIES:
+            out[k] = out[k][: step + 2]
+        for k in ACTION_SERIES:
+            out[k] = out[k][: step + 1]
+    return out
+
+
 def safety_region(
     policy,
     params: env_lib.EnvParams,

@@ -11,8 +11,11 @@ other:
 - the CAV's executed acceleration u as an arrow, with the policy's request u_rl beside it
   (dashed) and the CAV outlined in orange while the safety layer moves it (|u - u_rl| >
   :data:`ACTS`);
-- the CBF values, h_c = s_c - tau v_c for the CAV and the reduced-order h_j of each
-  follower, as bars (green >= 0, red < 0) and as time series up to the frame.
+- the CBF values, h_c of the CAV's barrier (``s_c - tau v_c`` for the paper's) and the
+  reduced-order h_j of each follower, as bars (green >= 0, red < 0) and as time series
+  up to the frame;
+- a rollout ends at its first collision, its last frame marked with who ran into whom
+  (a row that ended holds that frame while the others go on).
 
 The numbers of a frame are a :class:`Scene` (pure numpy, tested on its own); drawing
 only reads them. Files are GIF (pillow) or MP4 (ffmpeg, where it is on the PATH), written
@@ -49,6 +52,7 @@ class Scene(NamedTuple):
     u: float | None  # the CAV's executed acceleration, m/s^2
     u_rl: float | None  # the policy's request before the safety layer, m/s^2
     road: float  # m the head has driven (places the lane marks)
+    crash: str | None = None  # who ran into whom, on a rollout's last (collision) frame
 
     @property
     def layer_acts(self) -> bool:
@@ -70,26 +74,36 @@ def cbf_names(n: int, cav: int) -> tuple:
     return ("h_c", *(f"h_{j}" for j in range(cav + 1, n)))
 
 
-def scene(s, v, cav: int, tau: float, *, t=0.0, head=0.0, road=0.0, u=None, u_rl=None) -> Scene:
+def scene(s, v, cav: int, tau: float, *, t=0.0, head=0.0, road=0.0, u=None, u_rl=None,
+          h=None, crash=None) -> Scene:  # fmt: skip
     """One frame from a state: spacings ``s`` and speeds ``v`` (n,), the head's front
-    bumper at ``head`` m in the moving frame and ``road`` m driven."""
+    bumper at ``head`` m in the moving frame and ``road`` m driven; ``h`` the CBF values
+    (h_c, then each follower's; default the paper's at ``tau``), ``crash`` who ran into
+    whom on a collision frame."""
     from jaxplatoon.cbf import cbf_values
 
     s, v = np.asarray(s, np.float64), np.asarray(v, np.float64)
     gaps = np.concatenate([[0.0], np.cumsum(s[1:] + VEHICLE_LENGTH)])
-    h_c, h_f = (np.asarray(x, np.float64) for x in cbf_values(s, v, cav, tau))
-    values = np.concatenate([[h_c], h_f])
+    if h is None:
+        h_c, h_f = (np.asarray(x, np.float64) for x in cbf_values(s, v, cav, tau))
+        h = np.concatenate([[h_c], h_f])
+    values = np.asarray(h, np.float64)
     role, names = roles(len(s), cav)
     u = None if u is None else float(u)
     u_rl = None if u_rl is None else float(u_rl)
     return Scene(float(t), head - gaps, v, s, role, names,
                  dict(zip(cbf_names(len(s), cav), values.tolist(), strict=True)),
-                 u, u_rl, float(road))  # fmt: skip
+                 u, u_rl, float(road), crash)  # fmt: skip
 
 
 def scenes(study: dict, tau: float, v_star: float) -> list[Scene]:
-    """Every frame of a :func:`jaxplatoon.analysis.case_study` (T + 1 states): the head
-    placed by integrating its speed, relative to a frame moving at ``v_star``."""
+    """Every frame of a :func:`jaxplatoon.analysis.case_study` (T + 1 states) up to its
+    first collision (:func:`jaxplatoon.analysis.until_collision`; the last frame marked
+    with who ran into whom): the head placed by integrating its speed, relative to a
+    frame moving at ``v_star``; the CBF values the study's (its barrier's)."""
+    from jaxplatoon.analysis import until_collision
+
+    study = until_collision(study)
     t = np.asarray(study["t"], np.float64)
     v0 = np.asarray(study["v"], np.float64)[:, 0]
     dt = t[1] - t[0] if len(t) > 1 else 0.1
@@ -97,11 +111,13 @@ def scenes(study: dict, tau: float, v_star: float) -> list[Scene]:
     head = road - v_star * t
     u, u_rl = np.asarray(study["u"]), np.asarray(study["u_rl"])
     cav = int(study["cav"])
+    h = np.concatenate([np.asarray(study["h_cav"])[:, None], study["h_followers"]], axis=1)
     out = []
     for i in range(len(t)):
         k = min(i, len(u) - 1)  # the command taken from state i (the last state: the last)
+        crash = study["collided"] if i == len(t) - 1 else None
         out.append(scene(study["s"][i], study["v"][i], cav, tau, t=t[i], head=head[i],
-                         road=road[i], u=u[k], u_rl=u_rl[k]))  # fmt: skip
+                         road=road[i], u=u[k], u_rl=u_rl[k], h=h[i], crash=crash))  # fmt: skip
     return out
 
 
@@ -240,7 +256,7 @@ class View:
             layer = f"   layer {sc.u - sc.u_rl:+.2f} m/s^2" if sc.layer_acts else ""
             self.said.set_text(said + " m/s^2" + layer)
             self.said.set_color(LAYER_COLOR if sc.layer_acts else "0.2")
-        crash = "  COLLISION" if sc.collided else ""
+        crash = f"  COLLISION: {sc.crash}" if sc.crash else "  COLLISION" if sc.collided else ""
         self.head.set_text(f"{self.title}   t = {sc.t:5.1f} s{crash}".strip())
         self.head.set_color("tab:red" if sc.collided else "k")
         if self.bar_rects is not None:

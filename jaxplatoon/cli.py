@@ -445,12 +445,16 @@ def _reproduce_args(r) -> None:
     for name in ("slack_weight", "coupling", "correction_weight"):
         _add_field(r, name, CONFIG_OPTIONS[name] + " (the trained controllers')")
     r.add_argument("--no-ablation", action="store_true", help="skip the coupling ablation stage")
+    r.add_argument(
+        "--only", choices=("robust",), help="run one stage into an earlier reproduction in "
+        "--out: robust (the robust barrier's section)",
+    )  # fmt: skip
 
 
 def _reproduce(args) -> int:
     import dataclasses
 
-    from jaxplatoon.paper import FULL, SMOKE, reproduce
+    from jaxplatoon.paper import FULL, SMOKE, reproduce, reproduce_robust
 
     rc = SMOKE if args.smoke else FULL
     if args.seeds is not None:
@@ -465,7 +469,7 @@ def _reproduce(args) -> int:
     rc = dataclasses.replace(rc, train=rc.train.replace(**changes))
     if args.no_ablation:
         rc = dataclasses.replace(rc, ablation=())
-    reproduce(args.out, rc, report=_say)
+    (reproduce_robust if args.only == "robust" else reproduce)(args.out, rc, report=_say)
     return 0
 
 

@@ -15,12 +15,13 @@ from jaxplatoon.ppo import PRESETS
 
 
 def _assert_same_evaluation(got, want, path=""):
-    """Booleans and counts exactly, numbers to float32 round-off across machines."""
+    """Booleans, counts and names (who collided) exactly, numbers to float32 round-off
+    across machines."""
     if isinstance(want, dict):
         assert set(got) == set(want), path
         for k in want:
             _assert_same_evaluation(got[k], want[k], f"{path}/{k}")
-    elif isinstance(want, bool | int) or want is None:
+    elif isinstance(want, bool | int | str) or want is None:
         assert got == want, path
     else:
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4, err_msg=path)

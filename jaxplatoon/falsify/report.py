@@ -81,9 +81,11 @@ def _first_collision(tr: dict, targets) -> tuple[int | None, int]:
 
 def trace_figure(tr: dict, path, title: str) -> None:
     """Spacing, speed, acceleration and the CBFs of one rollout, vehicle by vehicle."""
+    from jaxplatoon.analysis import until_collision
     from jaxplatoon.figures import pyplot, save_figure
 
     plt = pyplot()
+    tr = until_collision(tr)  # nothing is drawn after the first collision
     c, t = tr["cav"], tr["t"]
     n = tr["s"].shape[1]
     fig, axes = plt.subplots(4, 1, figsize=(7, 9), sharex=True)
@@ -108,12 +110,32 @@ def trace_figure(tr: dict, path, title: str) -> None:
     if tr["collision_step"] >= 0:
         for ax in axes:
             ax.axvline(t[tr["collision_step"] + 1], color="r", lw=0.8, ls="--")
+        title += f"; collision: {tr['collided']}"
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=3, loc="best")
     axes[0].set_title(title)
     save_figure(fig, path)
     plt.close(fig)
+
+
+def _cav_at_fault(prob: Problem, key, budget: int, radii: int, rounds: int) -> dict:
+    """The smallest L-infinity override of the car ahead found that runs the CAV into it
+    (its own gap, not a follower's): the braking at which a CAV-at-fault collision first
+    appears, beside the barrier's assumed bound ``b_lead`` (for the robust barrier)."""
+    p = prob.params
+    lead = p.cav - 1
+    if lead not in prob.lay.vehicles:
+        return {"vehicle": vehicle_name(lead), "linf": None, "searched": False}
+    col = min_norm(prob, key, vehicles=(lead,), norms=("linf",), targets=(p.cav,),
+                   radii=radii, rounds=rounds, budget=budget)[lead]["linf"]  # fmt: skip
+    return {
+        "vehicle": vehicle_name(lead),
+        "searched": True,
+        "linf": None if col is None else col.norm,
+        "barrier": p.barrier,
+        "b_lead": float(p.b_lead) if p.barrier == "robust" else None,
+    }
 
 
 def falsify(
@@ -187,6 +209,9 @@ def falsify(
                 "disturbance": describe_point(norm_prob, col.y, t),
             }
         result["min_norm"]["by_vehicle"][vehicle_name(v)] = row
+    result["cav_at_fault"] = _cav_at_fault(
+        norm_prob, jax.random.fold_in(k_norm, 1), min_norm_budget, min_norm_radii, min_norm_rounds
+    )
     result["seconds"] = time.perf_counter() - t0
     return result, traces
 
@@ -247,8 +272,21 @@ def markdown(result: dict, title: str) -> str:
         "",
         markdown_table(["disturbed vehicle", "L-infinity", "L2"], norm_rows),
         "",
+        *_cav_at_fault_lines(result.get("cav_at_fault")),
     ]
     return "\n".join(lines)
+
+
+def _cav_at_fault_lines(r: dict | None) -> list[str]:
+    if not r or not r["searched"]:
+        return []
+    bound = f" (the robust barrier assumes at most {r['b_lead']:g})" if r["b_lead"] else ""
+    found = "none within the bounds" if r["linf"] is None else f"{r['linf']:.3g} m/s^2"
+    return [
+        f"The smallest override of {r['vehicle']} found that runs the CAV into it (its own "
+        f"gap, L-infinity): {found}{bound}.",
+        "",
+    ]
 
 
 def write(result: dict, traces: dict, out, title: str) -> None:

@@ -5,6 +5,7 @@
 - :mod:`.claims`: the paper's claims as data, each with the metric that measures ours
   and the rule that decides whether it holds;
 - :mod:`.ablation`: the coupling ablation that chose the default coupling;
+- :mod:`.robust`: the safe controllers with the robust CAV barrier beside the paper's;
 - :mod:`.report`: ``REPORT.md`` from ``metrics.json``;
 - :mod:`.figures`: every figure of the paper.
 
@@ -12,7 +13,7 @@ The library below never imports this package.
 """
 
 from jaxplatoon.paper.claims import CLAIMS, Claim, table
-from jaxplatoon.paper.pipeline import FULL, SMOKE, ReproduceConfig, reproduce
+from jaxplatoon.paper.pipeline import FULL, SMOKE, ReproduceConfig, reproduce, reproduce_robust
 from jaxplatoon.paper.report import write_report
 
 __all__ = [
@@ -22,6 +23,7 @@ __all__ = [
     "ReproduceConfig",
     "SMOKE",
     "reproduce",
+    "reproduce_robust",
     "table",
     "write_report",
 ]

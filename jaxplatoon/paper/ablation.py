@@ -182,8 +182,9 @@ class Budget(NamedTuple):
 def evaluate(runner, config: TrainConfig, budget: Budget = Budget()):
     """Per seed (the leading axis of ``runner``): the training-scenario return, correction
     and row activity over ``budget.train_platoons`` platoons, mu_eq, the gains, the case
-    studies' collision steps and the S1 and S2 safety regions on the budget's grid. One
-    vmapped call."""
+    studies' collision steps and who collided in them, and the S1 and S2 safety regions
+    on the budget's grid (``regions``, and ``regions_by``: who collided in each cell).
+    One vmapped call."""
     steps = case_steps = budget.steps
     train_platoons = budget.train_platoons
     pc = config.platoon
@@ -205,18 +206,21 @@ def evaluate(runner, config: TrainConfig, budget: Budget = Budget()):
             "mu_eq": mean_at_equilibrium(agent, base),
             "gains": gain_summary(agent["cbf"], pc.dt, pc.cav),
             "collision_step": case["collision_step"],
-            "regions": analysis.paper_regions(
+            "collision_by": case["collision_by"],
+            "regions_by": analysis.paper_regions(
                 pol,
                 base,
                 jax.random.key(3),
                 magnitudes=budget.magnitudes,
                 durations=budget.durations,
                 steps=steps,
+                by_vehicle=True,
             ),
         }
 
-    res = jax.jit(jax.vmap(one))(runner.agent, runner.si_state)
-    return jax.tree.map(np.asarray, res)
+    res = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(runner.agent, runner.si_state))
+    res["regions"] = ~res["regions_by"].any(axis=-1)  # (seeds, region, M, D): no collision
+    return res
 
 
 def _summaries(res: dict, rows, durations) -> dict:

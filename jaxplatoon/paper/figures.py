@@ -68,8 +68,8 @@ def safety_region(plt, regions, region: str, title: str, magnitudes, durations):
 def cbf_s1(plt, cases, drawn):
     fig, ax = plt.subplots(figsize=(6.5, 3.5))
     for name in drawn:
-        r = cases[name]["S1_hdv1_brakes"]
-        ax.plot(r["t"][0], r["h_cav"][0], lw=1.2, label=LABELS[name])
+        r = _seed0(cases[name]["S1_hdv1_brakes"])
+        ax.plot(r["t"], r["h_cav"], lw=1.2, label=LABELS[name])
     ax.axhline(0.0, color="r", ls=":", lw=1)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("CAV CBF $h_c = s_c - \\tau v_c$ (m)")
@@ -83,11 +83,11 @@ def cbf_s2(plt, cases, drawn):
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.5))
     for ax, (case, title) in zip(axes, S2_CASES, strict=True):
         for name in drawn:
-            r = cases[name][case]
-            first = int(np.asarray(r["cav"]).flat[0]) + 1
+            r = _seed0(cases[name][case])
+            first = int(r["cav"]) + 1
             for j, ls in ((0, "-"), (1, "--")):
                 label = f"{LABELS[name]}, veh. {first + j}"
-                ax.plot(r["t"][0], r["h_followers"][0][:, j], ls, lw=1, label=label)
+                ax.plot(r["t"], r["h_followers"][:, j], ls, lw=1, label=label)
         ax.axhline(0.0, color="r", ls=":", lw=1)
         ax.set_xlabel("time (s)")
         ax.set_ylabel("follower CBF $h_j$ (m)")
@@ -97,21 +97,31 @@ def cbf_s2(plt, cases, drawn):
     return fig
 
 
+def _seed0(r: dict) -> dict:
+    """Seed 0 of a case's results, ending at its first collision
+    (:func:`jaxplatoon.analysis.until_collision`)."""
+    from jaxplatoon.analysis import until_collision
+
+    return until_collision({k: np.asarray(v)[0] for k, v in r.items()})
+
+
 def _state_row(row, r, name: str, title: str, limits, dt: float) -> None:
-    """One controller's spacing, speed and acceleration panels in a case (seed 0)."""
-    t = r["t"][0]
-    cav = int(np.asarray(r["cav"]).flat[0])
-    for i in range(r["s"][0].shape[-1]):  # one colour per vehicle in every panel
+    """One controller's spacing, speed and acceleration panels in a case (seed 0), up to
+    its first collision."""
+    r = _seed0(r)
+    t = r["t"]
+    cav = int(r["cav"])
+    for i in range(r["s"].shape[-1]):  # one colour per vehicle in every panel
         kw = dict(lw=1.6 if i == cav else 1, color=f"C{i}")
         label = f"veh. {i}" + (" (CAV)" if i == cav else "")
         if i > 0:
-            row[0].plot(t, r["s"][0][:, i], **kw)
-        row[1].plot(t, r["v"][0][:, i], label=label, **kw)
-        row[2].plot(t[1:], r["a"][0][:, i], **kw)
+            row[0].plot(t, r["s"][:, i], **kw)
+        row[1].plot(t, r["v"][:, i], label=label, **kw)
+        row[2].plot(t[1:], r["a"][:, i], **kw)
     for lim in limits:
         row[2].axhline(lim, color="r", ls=":", lw=1)
-    step = int(np.asarray(r["collision_step"])[0])
-    status = f"collision at {step * dt:.1f} s" if step >= 0 else "no collision"
+    step = int(r["collision_step"])
+    status = f"{r['collided']} at {(step + 1) * dt:.1f} s" if step >= 0 else "no collision"
     row[0].set_ylabel(f"{LABELS[name]}\nspacing to leader (m)")
     row[1].set_ylabel("speed (m/s)")
     row[2].set_ylabel("accel. (m/s$^2$)")
@@ -215,6 +225,42 @@ def ablation_figure(doc: dict, path) -> None:
     ax.set_xlabel("mean |u - mu| on the training scenario (m/s^2)")
     ax.set_ylabel("return on the training scenario")
     ax.set_title("Coupling ablation (filled: S2 safe in both cases)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def robust_figure(doc: dict, path) -> None:
+    """ "Robust to the car ahead" (:mod:`jaxplatoon.paper.robust`): per controller and
+    barrier, the training-scenario return (mean and 95 % interval over seeds) against the
+    S1 region's share of cells where the CAV does not run into HDV 1, and of cells with no
+    collision at all (open markers)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8.5, 4.5))
+    markers = {"safe_rl": "o", "safe_rl_si": "D"}
+    colors: dict = {}
+    for r in doc["rows"].values():
+        b = r["barrier"]
+        label = "paper" if b["barrier"] == "paper" else f"robust, b_lead {b['b_lead']:g}"
+        color = colors.setdefault(label, f"C{len(colors)}")
+        y, yh = mean_ci(r["return"])
+        s1 = r["regions"]["S1"]
+        for key, face in (("cav_not_at_fault_cells", color), ("safe_cells", "white")):
+            x, xh = mean_ci(100.0 * np.asarray(s1[key], np.float64) / s1["cells"])
+            ax.errorbar(x, y, xerr=np.nan_to_num(xh), yerr=np.nan_to_num(yh), color=color,
+                        alpha=0.4)  # fmt: skip
+            ax.scatter([x], [y], marker=markers[r["controller"]], s=60, edgecolors=color,
+                       facecolors=face, linewidths=1.5, zorder=3)  # fmt: skip
+    for label, color in colors.items():
+        ax.plot([], [], color=color, label=label)
+    for c, m in markers.items():
+        ax.scatter([], [], marker=m, color="k", label=c)
+    ax.set_xlabel(
+        "S1 region (HDV 1 brakes): % of cells, filled CAV not at fault, open no collision"
+    )
+    ax.set_ylabel("return on the training scenario")
+    ax.set_title("Robust to the car ahead")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     save_figure(fig, path)

@@ -13,6 +13,10 @@ Stages, each timed:
 3. **report**: :func:`write_report` turns ``metrics.json`` into one row per claim of the
    paper; it refuses to write a partial table.
 
+Between them, the coupling ablation (:mod:`jaxplatoon.paper.ablation`) and "Robust to the
+car ahead" (:mod:`jaxplatoon.paper.robust`; :func:`reproduce_robust` runs it on its own
+into an earlier reproduction).
+
 The case studies and safety regions use each controller's seed-0 policy for the figures
 and every seed for the numbers (mean and 95 % interval over seeds).
 """
@@ -33,7 +37,7 @@ from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
 from jaxplatoon.falsify import MIN_NORM_WINDOW_S
 from jaxplatoon.io import atomic_write_text, machine
-from jaxplatoon.paper import ablation
+from jaxplatoon.paper import ablation, robust
 from jaxplatoon.paper.claims import TRAINED
 from jaxplatoon.paper.report import STAT_KEYS, write_report
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
@@ -65,6 +69,9 @@ class ReproduceConfig:
     si_steps: int = 4000
     si_platoons: int = 32
     ablation: tuple = ablation.VARIANTS  # the coupling ablation's variants (() skips it)
+    barriers: tuple = robust.VARIANTS  # "Robust to the car ahead"'s barriers (() skips it)
+    robust_settings: robust.Settings = robust.Settings()
+    robust_controllers: tuple = robust.CONTROLLERS
     # the worst case (jaxplatoon.falsify.min_norm): radii per round, rounds, episodes per ball
     falsify_radii: int = 8
     falsify_rounds: int = 2
@@ -92,6 +99,11 @@ SMOKE = ReproduceConfig(
     si_steps=30,
     si_platoons=2,
     ablation=ablation.SMOKE_VARIANTS,
+    barriers=robust.SMOKE_VARIANTS,
+    robust_controllers=("safe_rl_si",),
+    robust_settings=robust.Settings(
+        radii=2, rounds=1, budget=2, guarantee_episodes=256, guarantee_batch=256
+    ),
     falsify_radii=2,
     falsify_rounds=1,
     falsify_budget=2,
@@ -203,39 +215,15 @@ def _regions(policies, rc: ReproduceConfig) -> dict:
 
 def _worst_case(policies, rc: ReproduceConfig, report) -> dict:
     """Per controller, disturbed vehicle and norm, the smallest override found that makes
-    the CAV or a follower collide (:func:`jaxplatoon.falsify.min_norm`, overrides over the
-    safety regions' longest window), per seed: every seed of a controller searched at once
-    (its policy parameters are the search's data)."""
-    from jaxplatoon import falsify
-
-    base = env.make_params()
-    space = falsify.SearchSpace(window_s=falsify.MIN_NORM_WINDOW_S)
+    the CAV or a follower collide (:func:`jaxplatoon.paper.robust.min_norm_by_seed`), per
+    seed: every seed of a controller searched at once (its policy parameters are the
+    search's data)."""
+    s = robust.Settings(radii=rc.falsify_radii, rounds=rc.falsify_rounds, budget=rc.falsify_budget)
     out = {}
     for name, (runner, cfg) in policies.items():
-        if cfg is None:
-            prob = falsify.problem("car_following", base, space=space, steps=rc.region_steps)
-        else:
-            prob = falsify.problem(
-                lambda parts, cfg=cfg: trained_policy(parts, cfg), base, space=space,
-                steps=rc.region_steps, args=PolicyParts(runner.agent, runner.si_state),
-                members=jax.tree.leaves(runner.agent)[0].shape[0],
-            )  # fmt: skip
         t0 = time.perf_counter()
-        found = falsify.min_norm(
-            prob,
-            jax.random.key(17),
-            radii=rc.falsify_radii,
-            rounds=rc.falsify_rounds,
-            budget=rc.falsify_budget,
-        )
-        found = [found] if cfg is None else found  # one entry per seed
-        out[name] = {
-            falsify.vehicle_name(v): {
-                nm: [None if f[v][nm] is None else round(f[v][nm].norm, 4) for f in found]
-                for nm in falsify.NORMS
-            }
-            for v in prob.lay.vehicles
-        }
+        found, prob = robust.min_norm_by_seed(runner, cfg, rc.region_steps, s)
+        out[name] = robust.norms(found, prob.lay.vehicles)
         report(f"  worst case, {name}: {len(found)} seed(s), {time.perf_counter() - t0:.0f} s")
     return out
 
@@ -397,18 +385,60 @@ def _train_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     return trained
 
 
-def _ablation_stage(out: Path, rc: ReproduceConfig, report) -> dict:
-    """The coupling ablation's document (:func:`jaxplatoon.paper.ablation.run`)."""
-    report(f"[ablation] couplings x rewards: {len(rc.ablation)} variants, {rc.seeds} seeds")
-    budget = ablation.Budget(
+def _budget(rc: ReproduceConfig) -> ablation.Budget:
+    """What the ablation and the robust barrier's stage simulate per variant."""
+    return ablation.Budget(
         train_platoons=64 if not rc.smoke else 4,
         steps=rc.region_steps,
         magnitudes=ablation.ABLATION_MAGNITUDES if not rc.smoke else rc.magnitudes,
         durations=ablation.ABLATION_DURATIONS if not rc.smoke else rc.durations,
     )
+
+
+def _ablation_stage(out: Path, rc: ReproduceConfig, report) -> dict:
+    """The coupling ablation's document (:func:`jaxplatoon.paper.ablation.run`)."""
+    report(f"[ablation] couplings x rewards: {len(rc.ablation)} variants, {rc.seeds} seeds")
     return ablation.run(
-        rc.train, rc.ablation, rc.seeds, out / "runs" / "ablation", report, _member_mesh, budget
-    )
+        rc.train, rc.ablation, rc.seeds, out / "runs" / "ablation", report, _member_mesh,
+        _budget(rc),
+    )  # fmt: skip
+
+
+def _robust_stage(out: Path, rc: ReproduceConfig, report) -> dict:
+    """ "Robust to the car ahead" (:func:`jaxplatoon.paper.robust.run`); the paper barrier's
+    rows are the training stage's runs (reused)."""
+    report(f"[robust] barriers: {', '.join(b.name for b in rc.barriers)}, {rc.seeds} seeds")
+
+    def train(cfg, name):
+        return _train_one(cfg, rc.seeds, out / "runs" / name, report)
+
+    return robust.run(
+        rc.train, rc.barriers, rc.seeds, train, _budget(rc), rc.robust_settings, report,
+        rc.robust_controllers,
+    )  # fmt: skip
+
+
+def reproduce_robust(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
+    """The "Robust to the car ahead" stage on its own: added to ``out/metrics.json`` (of an
+    earlier reproduction, which must exist) and its report rewritten; the paper barrier's
+    runs are reused from ``out/runs`` where complete, else trained."""
+    from jaxplatoon.paper import figures
+
+    out = Path(out)
+    path = out / "metrics.json"
+    if not path.is_file():
+        raise ValueError(f"{path}: no reproduction to add to; run `make reproduce` first")
+    metrics = json.loads(path.read_text())
+    t = time.perf_counter()
+    metrics["robust"] = _robust_stage(out, rc, report)
+    figures.robust_figure(metrics["robust"], out / "figures" / "robust.png")
+    if "figures/robust.png" not in metrics["figures"]:
+        metrics["figures"].append("figures/robust.png")
+    metrics["stages"]["robust"] = time.perf_counter() - t
+    atomic_write_text(path, json.dumps(metrics, indent=1))
+    write_report(metrics, out)
+    report(f"wrote {out / 'REPORT.md'} (the robust stage: {metrics['stages']['robust']:.0f} s)")
+    return metrics
 
 
 def _analyses_stage(trained: dict, rc: ReproduceConfig, report) -> dict:
@@ -477,6 +507,11 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
         t = time.perf_counter()
         ablation_doc = _ablation_stage(out, rc, report)
         stages["ablation"] = time.perf_counter() - t
+    robust_doc = None
+    if rc.barriers:
+        t = time.perf_counter()
+        robust_doc = _robust_stage(out, rc, report)
+        stages["robust"] = time.perf_counter() - t
     t = time.perf_counter()
     results = _analyses_stage(trained, rc, report)
     stages["analyses"] = time.perf_counter() - t
@@ -490,9 +525,14 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
     if ablation_doc is not None:
         figures.ablation_figure(ablation_doc, fig_dir / "ablation.png")
         names.append("ablation.png")
+    if robust_doc is not None:
+        figures.robust_figure(robust_doc, fig_dir / "robust.png")
+        names.append("robust.png")
     metrics = _metrics(trained, results, rc, names)
     if ablation_doc is not None:
         metrics["ablation"] = ablation_doc
+    if robust_doc is not None:
+        metrics["robust"] = robust_doc
     stages["figures"] = time.perf_counter() - t
     metrics["stages"] = stages
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from jaxplatoon.analysis import fmt_ci
 from jaxplatoon.io import atomic_write_text, markdown_table
-from jaxplatoon.paper import ablation
+from jaxplatoon.paper import ablation, robust
 from jaxplatoon.paper.claims import table
 
 # the episode statistics of the report's last table (jaxplatoon.rollout.metrics keys)
@@ -100,6 +100,54 @@ def _shortfall(doc: dict) -> list[str]:
         + " recommended one fails: "
         + "; ".join(measured[k] for k in failed)
         + ".",
+        "",
+    ]
+
+
+def robust_section(metrics: dict) -> list[str]:
+    """The report's "Robust to the car ahead" section (empty without it)."""
+    doc = metrics.get("robust")
+    if doc is None:
+        return []
+    s, g = doc["settings"], doc["grid"]
+    failed = {
+        n: [k for k, ok in v.items() if not ok] for n, v in doc["verdicts"].items()
+    }  # fmt: skip
+    verdicts = [
+        f"- {n}: " + ("meets every criterion" if not f else "fails " + ", ".join(f))
+        for n, f in failed.items()
+    ]
+    return [
+        "## Robust to the car ahead",
+        "",
+        "The safe controllers trained with the robust CAV barrier (`--barrier robust "
+        "--b-lead B`, docs/method.md: no estimate of the car ahead, only its braking bound, "
+        "proven feasible and invariant in discrete time) beside the paper's barrier, on the "
+        f"same {doc['seeds']} seeds, budget and coupling. Return, |u - mu| and row activity "
+        "on the training scenario; the case studies (seeds colliding, and in brackets the "
+        "collisions where the CAV ran into HDV 1); the safety regions on a "
+        f"{len(g['magnitudes'])} x {len(g['durations'])} grid (0-6 m/s^2 x 0-8 s), the "
+        "share of cells without any collision and without the CAV at fault; the "
+        "minimum-norm collisions (CAV or a follower) per disturbed vehicle, and the "
+        "smallest L-infinity override of HDV 1 that runs the CAV into it (the braking "
+        "beyond b_lead at which a CAV collision first appears); the guarantee of the "
+        "seed-0 layer (its gains and estimate) against "
+        f"{s['guarantee_episodes']:,} adversarial episodes with HDV 1 within "
+        "[-b_lead, a_max] and every other vehicle and the CAV's command adversarial "
+        "(`benchmarks/results/guarantee.md` has 10^6 per estimate).",
+        "",
+        robust.table(doc),
+        "",
+        f"A robust barrier may be the default if for safe RL with SI its return is within "
+        f"{doc['criteria']['return_within']:.0%} of the paper barrier's, it adds no "
+        "collision in the case studies, neither region is smaller and its guarantee has no "
+        "CAV-at-fault collision and no infeasible step:",
+        "",
+        *verdicts,
+        "",
+        f"The criteria choose: **{doc['chosen']}**.",
+        "",
+        "![robust barrier](figures/robust.png)",
         "",
     ]
 
@@ -212,6 +260,7 @@ def write_report(metrics: dict, out) -> str:
         "",
         *ablation_section(metrics),
         *worst_case_section(metrics),
+        *robust_section(metrics),
         "## Figures",
         "",
         *[f"- `{name}`" for name in metrics.get("figures", [])],

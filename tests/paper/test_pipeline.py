@@ -3,6 +3,7 @@ killed in training resumes from its last checkpoint; seed i is ``train --seed i`
 bit; complete runs are reused, untrusted ones set aside), and the report's refusal of
 incomplete inputs."""
 
+import dataclasses
 import json
 
 import jax
@@ -72,7 +73,8 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
     """``make reproduce ARGS=--smoke``: every stage at a tiny budget. A reproduction killed
     in training resumes from its last checkpoint, its seed 1 is ``train --seed 1`` bit for
     bit, and a second run reuses the trained controllers instead of training them again."""
-    log, rc = [], reproduce.SMOKE
+    # the robust barrier's stage has a test of its own (test_robust_stage_...), run beside
+    log, rc = [], dataclasses.replace(reproduce.SMOKE, barriers=())
     si_cfg = rc.train.replace(controller="safe_rl_si")
     si_dir = tmp_path / "runs" / "safe_rl_si"
     # killed after its first chunk of updates (as an interruption would)
@@ -101,6 +103,7 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
         assert r["claim"] in report
     for stage in ("train", "ablation", "analyses", "figures"):
         assert f"{stage} " in report
+    assert "robust" not in metrics and "## Robust to the car ahead" not in report
     # the coupling ablation: a row per variant, with PPO of the same reward as baseline
     abl = metrics["ablation"]
     assert "## Coupling ablation" in report and abl["chosen"] in abl["variants"]
@@ -141,3 +144,41 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
     assert len(aside) == 1 and (aside[0] / "metrics.jsonl").exists(), log
     assert any("unreadable sweep.json" in line and "moved it to" in line for line in log), log
     assert (ppo_dir / "status.json").exists() and any("update 6/6" in line for line in log)
+
+
+def test_robust_stage_trains_both_barriers_on_the_same_seeds_and_reports_them(tmp_path):
+    """ "Robust to the car ahead" at the smoke budget: the paper barrier's row is the
+    training stage's own run (reused when complete), each row has every figure per seed,
+    the robust barrier's guarantee holds, and the section, the figure and the choice are
+    written; adding it to a folder without a reproduction is refused."""
+    from jaxplatoon.paper import figures, report
+
+    rc, log = reproduce.SMOKE, []
+    doc = reproduce._robust_stage(tmp_path, rc, log.append)
+    names = [f"safe_rl_si / {b.name}" for b in rc.barriers]
+    assert list(doc["rows"]) == names
+    assert (tmp_path / "runs" / "safe_rl_si" / "status.json").exists()
+    for name in names:
+        row = doc["rows"][name]
+        assert len(row["return"]) == rc.seeds and set(row["collided"]) == set(row["collides"])
+        for r in ("S1", "S2"):  # a cell where the CAV is at fault is a cell with a collision
+            reg = row["regions"][r]
+            pairs = zip(reg["safe_cells"], reg["cav_not_at_fault_cells"], strict=True)
+            assert all(a <= b for a, b in pairs)
+        assert set(row["min_norm"]) == {"head", "HDV 1", "HDV 3", "HDV 4"}
+        assert len(row["min_norm_cav_at_fault"]["linf"]) == rc.seeds
+    g = doc["rows"]["safe_rl_si / robust, b_lead 5"]["guarantee"]
+    assert g["infeasible"] == 0 and g["collided_cav_at_fault"] == 0 and g["started_outside"] == 0
+    assert set(doc["verdicts"]) == {"safe_rl_si / robust, b_lead 5"}
+    assert doc["chosen"] in names
+    text = "\n".join(report.robust_section({"robust": doc}))
+    assert "## Robust to the car ahead" in text and all(n in text for n in names)
+    assert f"The criteria choose: **{doc['chosen']}**" in text
+    figures.robust_figure(doc, tmp_path / "robust.png")
+    assert (tmp_path / "robust.png").read_bytes()[:4] == b"\x89PNG"
+    # a second stage reuses every run
+    log.clear()
+    reproduce._robust_stage(tmp_path, dataclasses.replace(rc, barriers=rc.barriers[:1]), log.append)
+    assert any("reusing the complete run" in line for line in log), log
+    with pytest.raises(ValueError, match="no reproduction to add to"):
+        reproduce.reproduce_robust(tmp_path / "empty", rc, log.append)
