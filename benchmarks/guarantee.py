@@ -9,8 +9,9 @@ over the 400-step episode), restarted every 25 generations. The car ahead of the
 robust barrier's one assumption. The safety layer (IPM, the paper's initial gains)
 filters the command with each estimate: the oracle (the true HDV accelerations), the
 nominal (1, 1, 1) model and the learned one (trained online for ``--si-steps`` steps on 64
-platoons). Rows: the robust barrier (b_lead = 5 m/s^2) with every estimate on
-``--episodes`` episodes; on ``--sweep-episodes`` each: the paper's barrier with every
+platoons). Rows: the robust barrier (b_lead = 5 m/s^2) with the oracle on ``--episodes``
+episodes and the nominal and learned estimates on ``--estimate-episodes``; on
+``--sweep-episodes`` each: the paper's barrier with every
 estimate under the same adversary, the robust barrier at b_lead = 6 and 8, and under the
 unbounded adversary (HDV 1 down to -6 m/s^2, beyond its bound).
 Collisions are counted by who ran into whom (:mod:`jaxplatoon.collisions`). A throughput
@@ -77,7 +78,8 @@ COLUMNS = {  # row key -> the guarantee's result key
 def runs(args):
     """``(run, barrier, b_lead, adversary, estimates, episodes)`` of every guarantee row."""
     every = ("oracle", "nominal", "learned")
-    out = [("guarantee", "robust", 5.0, "bounded", every, args.episodes)]
+    out = [("guarantee", "robust", 5.0, "bounded", ("oracle",), args.episodes)]
+    out.append(("guarantee", "robust", 5.0, "bounded", every[1:], args.estimate_episodes))
     out.append(("the paper's barrier", "paper", 5.0, "bounded", every, args.sweep_episodes))
     out += [("b_lead sweep", "robust", b, "bounded", ("oracle",), args.sweep_episodes)
             for b in (6.0, 8.0)]  # fmt: skip
@@ -87,7 +89,8 @@ def runs(args):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--episodes", type=int, default=10**6, help="robust, per estimate")
+    ap.add_argument("--episodes", type=int, default=10**6, help="robust, oracle estimate")
+    ap.add_argument("--estimate-episodes", type=int, default=10**6, help="robust, the others")
     ap.add_argument("--sweep-episodes", type=int, default=10**5, help="the other rows")
     ap.add_argument("--batch", type=int, default=8192)
     ap.add_argument("--throughput-generations", type=int, default=8)

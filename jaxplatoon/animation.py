@@ -287,13 +287,14 @@ def _figure(rows: int, width: float = 9.0, row_height: float = 2.6):
     return fig, axes
 
 
-def frame_image(s, v, cav: int, tau: float, *, t=0.0, u=None, title="", width=800) -> np.ndarray:
+def frame_image(s, v, cav: int, tau: float, *, t=0.0, u=None, title="", width=800,
+                h=None) -> np.ndarray:  # fmt: skip
     """An RGB image (height, width, 3) of one state: the road and the CBF bars of an
-    animation's frame (the Gymnasium adapter's ``render()``)."""
+    animation's frame (the Gymnasium adapter's ``render()``; ``h`` as :func:`scene`)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    sc = scene(s, v, cav, tau, t=t, u=u)
+    sc = scene(s, v, cav, tau, t=t, u=u, h=h)
     fig = Figure(figsize=(width / 100, 1.9), dpi=100)
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(1, 2, width_ratios=(4.2, 1), wspace=0.12, left=0.03, right=0.98,

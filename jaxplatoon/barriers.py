@@ -34,9 +34,11 @@ import jax.numpy as jnp
 from jaxplatoon import cbf
 from jaxplatoon.config import BARRIERS as BARRIER_NAMES
 
-# m/s^2: a robust bound within this of a_min is a_min. At the safe set's boundary braking
-# at a_min meets the rows exactly (the bound equals a_min); float32 round-off of bounds
-# built from speeds of ~30 m/s divided by dt is ~1e-5 m/s^2.
+# m/s^2: a robust bound within this below a_min is a_min. At the safe set's boundary
+# braking at a_min meets the rows exactly (the bound equals a_min); float32 round-off of
+# bounds built from speeds of ~30 m/s divided by dt is ~1e-5 m/s^2, and a state that
+# round-off puts 1e-7 m outside the set (h_r = -1e-7, a CAV standing d0 behind a stopped
+# car ahead) has a bound 1e-5 m/s^2 below a_min.
 ROUND_OFF = 1e-3
 
 
@@ -86,8 +88,8 @@ def _speed_bound(budget, v_c, B, params):
     below ``a_min`` (infeasible) when ``budget < 0``, where no speed is small enough."""
     dt, a_min = params.dt, params.a_min
     ub = (max_speed_for(budget, B, dt) - v_c) / dt
-    ub = jnp.where((ub < a_min) & (ub >= a_min - ROUND_OFF), a_min, ub)
-    return jnp.where(budget >= 0.0, ub, a_min + budget / (dt * dt))
+    ub = jnp.where(budget >= 0.0, ub, a_min + budget / (dt * dt))
+    return jnp.where((ub < a_min) & (ub >= a_min - ROUND_OFF), a_min, ub)
 
 
 def robust_terms(s, v, f_hat, k: cbf.CBFGains, params, followers: bool = True) -> cbf.CBFTerms:

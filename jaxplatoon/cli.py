@@ -377,6 +377,7 @@ def _evaluate_args(e) -> None:
         "--controller", default="car_following", help="a built-in controller, when no "
         "--run-dir or --pretrained is given",
     )  # fmt: skip
+    _add_barrier_options(e)
 
 
 def _evaluate(args) -> int:
@@ -397,6 +398,7 @@ def _evaluate(args) -> int:
         cfg, policy = trained
         controllers = {cfg.controller: policy, "car_following": "car_following"}
         platoon = cfg.platoon
+    platoon = _with_barrier(platoon, args)  # a run's controller behind another barrier
     print(eval_markdown(evaluate_controllers(controllers, platoon, jax.random.key(1234))))
     return 0
 

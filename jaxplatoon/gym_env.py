@@ -123,10 +123,13 @@ class PlatoonEnv(gym.Env):
         if self.render_mode != "rgb_array" or self.state is None:
             return None
         from jaxplatoon.animation import frame_image
+        from jaxplatoon.barriers import barrier_values
 
-        p = self.params
-        t = float(self.state.t) * float(p.dt)
-        return frame_image(self.state.s, self.state.v, p.cav, float(p.tau), t=t, u=self._last_u)
+        p, st = self.params, self.state
+        h_c, h_f = barrier_values(st.s, st.v, p)  # the CBF values of the params' barrier
+        h = np.concatenate([np.reshape(h_c, 1), np.asarray(h_f)])
+        t = float(st.t) * float(p.dt)
+        return frame_image(st.s, st.v, p.cav, float(p.tau), t=t, u=self._last_u, h=h)
 
 
 class PlatoonVectorEnv(VectorEnv):

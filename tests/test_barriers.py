@@ -127,6 +127,23 @@ def test_invariance_is_not_vacuous_on_the_boundary_the_layer_holds(one_step):
     assert float(out["h_next"]) == pytest.approx(0.0, abs=TOL)
 
 
+def test_round_off_at_standstill_leaves_the_layer_feasible():
+    """The CAV standing d0 behind a stopped car ahead, a float32 ulp inside or outside the
+    safe set (the state the guarantee's adversary reached): braking is admissible, not an
+    infeasible QP; a real shortfall (0.3 m/s there) still is."""
+    p = _params()
+    k = cbf.gains(cbf.init_cbf_params(2), p.dt)
+    stopped = jnp.zeros(5, jnp.float32)
+    for gap in (2.0, np.nextafter(np.float32(2.0), np.float32(3.0)),
+                np.nextafter(np.float32(2.0), np.float32(0.0))):  # fmt: skip
+        s = jnp.full(5, 20.0, jnp.float32).at[2].set(gap)
+        t = barriers.robust_terms(s, stopped, stopped, k, p)
+        assert not bool(cbf.is_infeasible(t)), gap
+        assert float(cbf.upper_bound(t)) >= -5.0
+    s = jnp.full(5, 20.0, jnp.float32).at[2].set(2.0)
+    assert bool(cbf.is_infeasible(barriers.robust_terms(s, stopped.at[2].set(0.3), stopped, k, p)))
+
+
 @pytest.mark.parametrize("method", ["ipm", "qpax"])
 def test_solvers_agree_with_the_exact_solution_under_the_robust_barrier(method):
     p = _params(6.0)
@@ -225,3 +242,8 @@ def test_cli_refuses_a_bad_b_lead_in_one_line_with_exit_code_2(capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["train", "--barrier", "rss"])
     assert e.value.code == 2
+    capsys.readouterr()
+    # a shipped controller evaluated behind the robust barrier instead of its own
+    assert cli.main(["evaluate", "--pretrained", "safe_rl_si", "--barrier", "robust"]) == 0
+    out = capsys.readouterr().out
+    assert "who ran into whom" in out and "CAV at fault / rear-ended / other" in out

@@ -150,6 +150,31 @@ class _Tally:
         self.records["first_infeasible"] = worst_first[: self.keep]
         self.done += stats["min_h"].shape[0]
 
+    def result(self, run: dict, params, wall: float, compile_s: float) -> dict:
+        """:func:`guarantee`'s result: ``run`` (its settings), the counts, the worst values,
+        the rates and the examples."""
+        done, batch = self.done, run["batch"]
+        return {
+            "episodes": done,
+            **run,
+            "barrier": params.barrier,
+            "b_lead": float(params.b_lead),
+            **self.totals,
+            "episodes_with_infeasible": self.episodes_with_infeasible,
+            "min_h_cav": self.worst["min_h"],
+            "min_h_cav_after_collisions": self.worst["min_h_all"],
+            "min_h_cav_checked": self.worst["min_h_checked"],
+            "seconds": wall,
+            "first_generation_seconds": compile_s,
+            "episodes_per_s": done / wall,
+            # after the first generation (which compiles): the rate a longer run approaches
+            "steady_episodes_per_s": (done - batch) / max(wall - compile_s, 1e-9)
+            if done > batch
+            else None,
+            "infeasible_examples": self.records["first_infeasible"],
+            "violation_examples": self.records["first_violation"],
+        }
+
     def line(self, rate: float) -> str:
         t = self.totals
         return (
@@ -225,28 +250,6 @@ def guarantee(
         g += 1
         if report is not None and (g % generations == 0 or tally.done >= episodes):
             report(tally.line(tally.done / (time.perf_counter() - t_start)))
-    wall, done = time.perf_counter() - t_start, tally.done
-    return {
-        "episodes": done,
-        "steps_per_episode": prob.steps,
-        "batch": batch,
-        "devices": devices if split else 1,
-        "generations_per_restart": generations,
-        "barrier": params.barrier,
-        "b_lead": float(params.b_lead),
-        "lead_accel": prob.space.lead_accel,
-        **tally.totals,
-        "episodes_with_infeasible": tally.episodes_with_infeasible,
-        "min_h_cav": tally.worst["min_h"],
-        "min_h_cav_after_collisions": tally.worst["min_h_all"],
-        "min_h_cav_checked": tally.worst["min_h_checked"],
-        "seconds": wall,
-        "first_generation_seconds": compile_s,
-        "episodes_per_s": done / wall,
-        # after the first generation (which compiles): the rate a longer run approaches
-        "steady_episodes_per_s": (done - batch) / max(wall - compile_s, 1e-9)
-        if done > batch
-        else None,
-        "infeasible_examples": tally.records["first_infeasible"],
-        "violation_examples": tally.records["first_violation"],
-    }
+    run = {"steps_per_episode": prob.steps, "batch": batch, "devices": devices if split else 1,
+           "generations_per_restart": generations, "lead_accel": prob.space.lead_accel}  # fmt: skip
+    return tally.result(run, params, time.perf_counter() - t_start, compile_s)

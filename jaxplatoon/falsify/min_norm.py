@@ -22,6 +22,16 @@ class Collision(NamedTuple):
     y: np.ndarray
 
 
+def _ball_tasks(lay, n: int, targets, batches, single: bool):
+    """The tasks of one round: per member, a ball of each ``(vehicle, norm), radius``."""
+    tasks = [
+        stack([task(lay, n, targets=targets, vehicles=(p[0],), perturb=False, norm=p[1],
+                    radius=rad) for p, rad in batch])
+        for batch in batches
+    ]  # fmt: skip
+    return tasks[0] if single else stack(tasks)
+
+
 def min_norm(
     prob: Problem,
     key,
@@ -63,17 +73,7 @@ def min_norm(
             [(p, np.linspace(lo[m][p], hi[m][p], radii + 1)[1:]) for p in pairs] for m in range(M)
         ]
         batches = [[(p, float(rad)) for p, g in grid for rad in g] for grid in grids]
-        tasks = [
-            stack(
-                [
-                    task(lay, n, targets=targets, vehicles=(p[0],), perturb=False, norm=p[1],
-                         radius=rad)
-                    for p, rad in batch
-                ]
-            )
-            for batch in batches
-        ]  # fmt: skip
-        tasks = tasks[0] if prob.members is None else stack(tasks)
+        tasks = _ball_tasks(lay, n, targets, batches, prob.members is None)
         found, seconds = _timed(
             lambda r=r, tasks=tasks: search(
                 prob, searcher, jax.random.fold_in(key, r), tasks, budget

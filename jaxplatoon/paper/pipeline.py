@@ -412,10 +412,12 @@ def _robust_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     def train(cfg, name):
         return _train_one(cfg, rc.seeds, out / "runs" / name, report)
 
-    return robust.run(
+    doc = robust.run(
         rc.train, rc.barriers, rc.seeds, train, _budget(rc), rc.robust_settings, report,
         rc.robust_controllers,
     )  # fmt: skip
+    doc["machine"] = "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine())
+    return doc
 
 
 def reproduce_robust(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:

@@ -117,6 +117,7 @@ def robust_section(metrics: dict) -> list[str]:
         f"- {n}: " + ("meets every criterion" if not f else "fails " + ", ".join(f))
         for n, f in failed.items()
     ]
+    ran = f" Run on {doc['machine']}." if "machine" in doc else ""
     return [
         "## Robust to the car ahead",
         "",
@@ -134,7 +135,7 @@ def robust_section(metrics: dict) -> list[str]:
         "seed-0 layer (its gains and estimate) against "
         f"{s['guarantee_episodes']:,} adversarial episodes with HDV 1 within "
         "[-b_lead, a_max] and every other vehicle and the CAV's command adversarial "
-        "(`benchmarks/results/guarantee.md` has 10^6 per estimate).",
+        f"(`benchmarks/results/guarantee.md` has more episodes).{ran}",
         "",
         robust.table(doc),
         "",

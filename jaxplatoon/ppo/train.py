@@ -353,9 +353,7 @@ def env_step(
     ``env_params`` defaults to ``runner.env_params``. :func:`update` passes them in
     explicitly, so the rollout scan holds them as a loop constant rather than as carried
     state (XLA can then hoist work on them out of the loop). The runner's
-    :func:`runner_hyper` gives the coupling: what is stored for the update and the reward
-    penalty.
-    """
+    :func:`runner_hyper` gives the coupling: what is stored and the reward penalty."""
     config, B, p_axis = c.config, c.config.num_envs, _platoon_axis(c)
     agent = runner.agent
     env_params = runner.env_params if env_params is None else env_params
