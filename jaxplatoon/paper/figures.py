@@ -233,35 +233,34 @@ def ablation_figure(doc: dict, path) -> None:
 
 def robust_figure(doc: dict, path) -> None:
     """ "Robust to the car ahead" (:mod:`jaxplatoon.paper.robust`): per controller and
-    barrier, the training-scenario return (mean and 95 % interval over seeds) against the
-    S1 region's share of cells where the CAV does not run into HDV 1, and of cells with no
-    collision at all (open markers)."""
+    barrier, the training-scenario return (mean and 95 % interval over seeds) against each
+    safety region's share of cells with no collision (filled) and with the CAV not at
+    fault (open)."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(8.5, 4.5))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     markers = {"safe_rl": "o", "safe_rl_si": "D"}
     colors: dict = {}
-    for r in doc["rows"].values():
-        b = r["barrier"]
-        label = "paper" if b["barrier"] == "paper" else f"robust, b_lead {b['b_lead']:g}"
-        color = colors.setdefault(label, f"C{len(colors)}")
-        y, yh = mean_ci(r["return"])
-        s1 = r["regions"]["S1"]
-        for key, face in (("cav_not_at_fault_cells", color), ("safe_cells", "white")):
-            x, xh = mean_ci(100.0 * np.asarray(s1[key], np.float64) / s1["cells"])
-            ax.errorbar(x, y, xerr=np.nan_to_num(xh), yerr=np.nan_to_num(yh), color=color,
-                        alpha=0.4)  # fmt: skip
-            ax.scatter([x], [y], marker=markers[r["controller"]], s=60, edgecolors=color,
-                       facecolors=face, linewidths=1.5, zorder=3)  # fmt: skip
+    for ax, region in zip(axes, ("S1", "S2"), strict=True):
+        for r in doc["rows"].values():
+            b = r["barrier"]
+            label = "paper" if b["barrier"] == "paper" else f"robust, b_lead {b['b_lead']:g}"
+            color = colors.setdefault(label, f"C{len(colors)}")
+            y, yh = mean_ci(r["return"])
+            reg = r["regions"][region]
+            for key, face in (("safe_cells", color), ("cav_not_at_fault_cells", "white")):
+                x, xh = mean_ci(100.0 * np.asarray(reg[key], np.float64) / reg["cells"])
+                ax.errorbar(x, y, xerr=np.nan_to_num(xh), yerr=np.nan_to_num(yh),
+                            color=color, alpha=0.4)  # fmt: skip
+                ax.scatter([x], [y], marker=markers[r["controller"]], s=60, edgecolors=color,
+                           facecolors=face, linewidths=1.5, zorder=3)  # fmt: skip
+        ax.set_xlabel(f"{region} region, % of cells: no collision (filled), CAV not at fault")
+        ax.grid(alpha=0.3)
     for label, color in colors.items():
-        ax.plot([], [], color=color, label=label)
+        axes[1].plot([], [], color=color, label=label)
     for c, m in markers.items():
-        ax.scatter([], [], marker=m, color="k", label=c)
-    ax.set_xlabel(
-        "S1 region (HDV 1 brakes): % of cells, filled CAV not at fault, open no collision"
-    )
-    ax.set_ylabel("return on the training scenario")
-    ax.set_title("Robust to the car ahead")
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.grid(alpha=0.3)
+        axes[1].scatter([], [], marker=m, color="k", label=c)
+    axes[0].set_ylabel("return on the training scenario")
+    fig.suptitle("Robust to the car ahead")
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     save_figure(fig, path)
     plt.close(fig)

@@ -131,6 +131,7 @@ def _guarantee(runner, cfg: TrainConfig, s: Settings) -> dict:
         batch=s.guarantee_batch,
     )  # fmt: skip
     keys = ("episodes", "infeasible", "violations", "started_outside", "collided_cav_at_fault")
+    keys += ("infeasible_inside", "collided_cav_at_fault_inside")
     return {k: r[k] for k in (*keys, "collided_cav_rear_ended", "collided_other", "min_h_cav")}
 
 
@@ -204,12 +205,13 @@ def criteria(row: dict, rows: dict) -> dict:
         np.mean(row["regions"][r]["safe_cells"]) >= np.mean(paper["regions"][r]["safe_cells"])
         for r in analysis.REGIONS
     )
-    g = row["guarantee"]
+    g = row["guarantee"]  # the claim is for episodes that start in the safe set
+    at_fault = g.get("collided_cav_at_fault_inside", g["collided_cav_at_fault"])
     return {
         "return": bool(ret >= ret_p - CRITERIA["return_within"] * abs(ret_p)),
         "no new case collisions": not new,
         "regions no smaller": bool(bigger),
-        "guarantee": g["collided_cav_at_fault"] == 0 and g["infeasible"] == 0,
+        "guarantee": at_fault == 0 and g.get("infeasible_inside", g["infeasible"]) == 0,
     }
 
 
@@ -263,7 +265,8 @@ def _row(name: str, r: dict, rows: dict) -> list:
         *regions,
         ", ".join(per_vehicle),
         f"{np.mean(at_fault):.2f} ({len(at_fault)}/{n})" if at_fault else f"none (0/{n})",
-        f"{g['collided_cav_at_fault']} / {g['infeasible']} ({g['episodes']:,})",
+        f"{g['collided_cav_at_fault']} / {g['infeasible']} ({g['episodes']:,}; "
+        f"{g['started_outside']:,} start outside the safe set)",
         "-" if r["train_wall_s"] is None else f"{r['train_wall_s']:.0f}",
     ]
 
