@@ -59,7 +59,7 @@ def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
     dev_tail = jnp.sum((traj.v[:, -1] - params.v_star) ** 2)
     dev_head = jnp.max(jnp.sum((traj.v[:, :c] - params.v_star) ** 2, axis=0))
     out = {
-        "collision": jnp.any(s[:, 1:] <= 0.0),
+        "collision": jnp.any(by),  # some gap closed at the first collision
         "collision_by": by,
         **{f"collision_{k}": x for k, x in kinds(by, c).items()},
         "min_spacing": jnp.min(traj.s[:, 1:], axis=0),

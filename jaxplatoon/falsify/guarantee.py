@@ -69,7 +69,7 @@ def _episode_stats(traj, p, tol):
         "infeasible_leader_beyond_a_min": jnp.sum(leader_beyond),
         "started_outside": ~inside,
         "infeasible_inside": jnp.where(inside, jnp.sum(infeasible), 0),
-        "collided": jnp.any(traj.s[1:, 1:] <= 0.0),
+        "collided": jnp.any(by),
         **{f"collided_{k}": x for k, x in kind.items()},
         "collided_cav_at_fault_inside": kind["cav_at_fault"] & inside,
         "min_h": jnp.min(h_alive),  # the adversary's objective: up to the first collision
