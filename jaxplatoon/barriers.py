@@ -22,6 +22,16 @@ table, chosen by ``PlatoonConfig.barrier`` (``EnvParams.barrier``):
   ``h_r >= 0``, braking at ``a_min`` meets both, and the state stays in the safe set:
   the proof is in ``docs/method.md`` ("A barrier robust to the car ahead").
 
+The CAV row's gain starts at ``1/dt`` for the robust barrier (``gamma = 1``, the row is
+then the one-step shield ``h_r(x') >= 0``, as RSS acts only at its safe distance), not at
+the paper's 1/s (``TrainConfig.init_k_cav`` sets it). Its safe set already assumes the car
+ahead brakes at ``b_lead`` from now on, so along that worst case ``h_r`` falls by about
+``dt v_c (1 + u/B)`` a step, and a row of gain ``gamma`` lets the CAV hold its speed only
+where ``h_r >= dt v_c / gamma``: 15 m at 15 m/s for the paper's ``gamma = 0.1``, which
+made the CAV brake at the equilibrium (safe RL, 3 seeds: return -253 against -156 at
+``gamma = 1`` and -159 with the paper's barrier; ``docs/method.md``). At ``gamma = 1``
+the gain's sigmoid is saturated and training leaves it there.
+
 The follower rows are the paper's in both (soft, with slacks, driven by ``F_hat_j``).
 """
 
@@ -128,16 +138,21 @@ def paper_h(s, v, params):
 
 
 class Barrier(NamedTuple):
-    """A row of :data:`BARRIERS`: its QP terms and its CAV barrier value."""
+    """A row of :data:`BARRIERS`: its QP terms, its CAV barrier value and the CAV row's
+    initial gain (``TrainConfig.init_k_cav`` 0 takes it)."""
 
     terms: object  # (s, v, f_hat, gains, params, followers) -> CBFTerms
     h_cav: object  # (s, v, params) -> h_c (m)
     label: str
+    init_k_cav: object  # dt -> 1/s, or None: the followers' init_k_cbf
 
 
 BARRIERS = {
-    "paper": Barrier(paper_terms, paper_h, "paper: h_c = s_c - tau v_c"),
-    "robust": Barrier(robust_terms, robust_h, "robust to the car ahead braking at b_lead"),
+    "paper": Barrier(paper_terms, paper_h, "paper: h_c = s_c - tau v_c", lambda dt: None),
+    # the robust CAV row starts in its one-step shield form, gamma = k dt = 1 (see below)
+    "robust": Barrier(
+        robust_terms, robust_h, "robust to the car ahead braking at b_lead", lambda dt: 1.0 / dt
+    ),
 }
 if tuple(BARRIERS) != BARRIER_NAMES:  # the config names them; the two must agree
     raise ImportError(f"barriers {tuple(BARRIERS)} differ from config.BARRIERS {BARRIER_NAMES}")

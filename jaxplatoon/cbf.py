@@ -58,18 +58,24 @@ def _logit(p):
     return jnp.log(p) - jnp.log1p(-p)
 
 
-def init_cbf_params(n_followers: int, dt: float = 0.1, k_cbf=1.0, k_feas=10.0) -> CBFParams:
-    """theta_cbf at the initial gains ``k_cbf`` (CAV and followers) and ``k_feas``, by
-    default the paper's {1, 1, ..., 10}. Any argument may be traced; concrete ones are
-    checked."""
-    concrete = all(isinstance(x, int | float) for x in (dt, k_cbf))
-    if concrete and not 0 < k_cbf * dt <= 1:
-        raise ValueError(f"k_cbf must be in (0, 1/dt] = (0, {1 / dt}], got {k_cbf}")
+def _raw_gain(k, dt, name):
+    """The sigmoid parameter of a CBF gain ``k`` in (0, 1/dt] (checked where concrete)."""
+    if all(isinstance(x, int | float) for x in (dt, k)) and not 0 < k * dt <= 1:
+        raise ValueError(f"{name} must be in (0, 1/dt] = (0, {1 / dt}], got {k}")
+    return _logit(jnp.clip(jnp.float32(k) * dt, 1e-6, 1 - 1e-6))
+
+
+def init_cbf_params(
+    n_followers: int, dt: float = 0.1, k_cbf=1.0, k_feas=10.0, k_cav=None
+) -> CBFParams:
+    """theta_cbf at the initial gains ``k_cbf`` (the followers, and the CAV where ``k_cav``
+    is None), ``k_cav`` and ``k_feas``, by default the paper's {1, 1, ..., 10}. Any
+    argument may be traced; concrete ones are checked."""
+    raw = _raw_gain(k_cbf, dt, "k_cbf")
     if isinstance(k_feas, int | float) and k_feas <= 0:
         raise ValueError(f"k_feas must be > 0, got {k_feas}")
-    raw = _logit(jnp.clip(jnp.float32(k_cbf) * dt, 1e-6, 1 - 1e-6))
     return CBFParams(
-        raw_cav=raw,
+        raw_cav=raw if k_cav is None else _raw_gain(k_cav, dt, "k_cav"),
         raw_followers=jnp.full((n_followers,), raw),
         raw_feas=jnp.log(jnp.expm1(jnp.float32(k_feas))),
     )

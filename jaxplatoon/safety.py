@@ -174,10 +174,11 @@ def _ipm_options(dtype, options):
     return out
 
 
-def init_theta(n_followers: int, dt=0.1, k_cbf=1.0, k_feas=10.0) -> cbf.CBFParams:
-    """The layer's trainable theta_cbf at the initial gains ``k_cbf`` (CAV and followers)
-    and ``k_feas``: by default the paper's {1, ..., 1, 10}. The gains may be traced."""
-    return cbf.init_cbf_params(n_followers, dt, k_cbf, k_feas)
+def init_theta(n_followers: int, dt=0.1, k_cbf=1.0, k_feas=10.0, k_cav=None) -> cbf.CBFParams:
+    """The layer's trainable theta_cbf at the initial gains ``k_cbf`` (the followers, and
+    the CAV where ``k_cav`` is None), ``k_cav`` and ``k_feas``: by default the paper's
+    {1, ..., 1, 10}. The gains may be traced."""
+    return cbf.init_cbf_params(n_followers, dt, k_cbf, k_feas, k_cav)
 
 
 def gain_summary(theta_cbf: cbf.CBFParams, dt, cav: int | None = None) -> dict:

@@ -60,6 +60,9 @@ class TrainConfig:
     # files written before these fields existed read as the defaults
     init_k_cbf: float = field(default=1.0, metadata={"optional": True})
     init_k_feas: float = field(default=10.0, metadata={"optional": True})
+    # the CAV row's initial gain alone; 0 = the barrier's own (barriers.BARRIERS: the
+    # paper's init_k_cbf, the robust barrier 1/dt, its one-step shield form)
+    init_k_cav: float = field(default=0.0, metadata={"optional": True})
     # the penalty b_j on the follower slacks of the safety layer's QP (paper: 1)
     slack_weight: float = field(default=1.0, metadata={"optional": True})
     # The policy-QP coupling (one of COUPLINGS) and the weight of its penalty. The default,
@@ -118,6 +121,11 @@ class TrainConfig:
             "init_k_cbf",
             f"in (0, 1/dt] = (0, {1 / self.platoon.dt:g}]",
         )
+        need(
+            self.init_k_cav == 0 or 0 < self.init_k_cav * self.platoon.dt <= 1,
+            "init_k_cav",
+            f"0 (the barrier's own) or in (0, 1/dt] = (0, {1 / self.platoon.dt:g}]",
+        )
         need(self.init_k_feas > 0, "init_k_feas", "> 0")
         need(self.slack_weight > 0, "slack_weight", "> 0")
         need(self.coupling in COUPLINGS, "coupling", f"one of {tuple(COUPLINGS)}")
@@ -149,6 +157,15 @@ class TrainConfig:
     @property
     def estimator_kind(self) -> str:
         return self.estimator or controllers.make(self.controller).estimator
+
+    @property
+    def init_cav_gain(self) -> float:
+        """The CAV row's initial gain (1/s): ``init_k_cav``, or where that is 0 the
+        barrier's own (:data:`jaxplatoon.barriers.BARRIERS`; the paper's is ``init_k_cbf``)."""
+        from jaxplatoon.barriers import BARRIERS
+
+        own = BARRIERS[self.platoon.barrier].init_k_cav(self.platoon.dt)
+        return self.init_k_cav or (self.init_k_cbf if own is None else own)
 
     @property
     def has_layer(self) -> bool:

@@ -59,6 +59,7 @@ SWEEPABLE = (
     "vf_coef",
     "init_log_std",
     "init_k_cbf",
+    "init_k_cav",
     "init_k_feas",
     "tau",
     "slack_weight",

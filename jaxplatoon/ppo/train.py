@@ -88,7 +88,8 @@ class Hyper(NamedTuple):
 
     ``lr``, ``ent_coef``, ``clip_eps`` and ``vf_coef`` act in each update, and so does
     ``slack_weight``, the safety layer's follower slack penalty b_j; ``init_log_std`` and
-    the initial CBF gains ``init_k_cbf`` (CAV and followers) and ``init_k_feas`` at
+    the initial CBF gains ``init_k_cbf`` (followers), ``init_k_cav`` (the CAV row's:
+    ``TrainConfig.init_cav_gain``) and ``init_k_feas`` at
     initialisation; ``tau``, the CBFs' time headway, is written into the runner's
     ``EnvParams`` at initialisation. ``store_executed`` (1 for the ``authors`` coupling,
     else 0), ``correction_loss``, ``correction_loss_actor`` and ``correction_reward``
@@ -103,6 +104,7 @@ class Hyper(NamedTuple):
     vf_coef: object
     init_log_std: object
     init_k_cbf: object
+    init_k_cav: object
     init_k_feas: object
     tau: object
     slack_weight: object
@@ -156,6 +158,7 @@ def hyper(config: TrainConfig) -> Hyper:
         vf_coef=config.vf_coef,
         init_log_std=config.init_log_std,
         init_k_cbf=config.init_k_cbf,
+        init_k_cav=config.init_cav_gain,
         init_k_feas=config.init_k_feas,
         tau=config.platoon.tau,
         slack_weight=config.slack_weight,
@@ -326,7 +329,9 @@ def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
         "actor": Actor().init(k_actor, dummy, -5.0, 5.0),
         "critic": Critic().init(k_critic, dummy),
         "log_std": jnp.asarray(h.init_log_std, jnp.float32),
-        "cbf": safety.init_theta(pc.n - 1 - pc.cav, pc.dt, h.init_k_cbf, h.init_k_feas),
+        "cbf": safety.init_theta(
+            pc.n - 1 - pc.cav, pc.dt, h.init_k_cbf, h.init_k_feas, h.init_k_cav
+        ),
     }
     obs, env_state = jax.vmap(env.reset, in_axes=(0, _platoon_axis(c)))(
         jax.random.split(k_reset, B), env_params

@@ -34,6 +34,7 @@ GRID = (
     ("vf_coef", (1.0,)),
     ("init_log_std", (-0.5,)),
     ("init_k_cbf", (2.0,)),
+    ("init_k_cav", (3.0,)),
     ("init_k_feas", (5.0,)),
     ("slack_weight", (3.0,)),
     ("coupling", ("mean_penalty",)),  # a name: its numbers are traced like the rest

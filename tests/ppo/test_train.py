@@ -356,6 +356,27 @@ def test_train_config_validation():
     assert TrainConfig(**many, platoon=jp.PlatoonConfig(heterogeneous=True)).num_envs == 16_384
     with pytest.raises(ValueError, match="TrainConfig.init_k_cbf"):
         TrainConfig(init_k_cbf=20.0)  # the CBF gains live in (0, 1/dt]
+    with pytest.raises(ValueError, match=r"TrainConfig.init_k_cav must be 0 \(the barrier's"):
+        TrainConfig(init_k_cav=-1.0)
+
+
+def test_the_cav_rows_initial_gain_is_the_barriers_own_unless_given():
+    """``init_k_cav`` 0: the paper barrier's CAV gain starts at ``init_k_cbf`` (the followers'),
+    the robust barrier's at 1/dt (its one-step shield form, gamma = 1); a value given wins.
+    The initial theta_cbf holds the gain, and the followers keep ``init_k_cbf``."""
+    robust = jp.PlatoonConfig(barrier="robust")
+    cases = [  # (config, the CAV's initial gain, the followers')
+        (TrainConfig(init_k_cbf=2.0), 2.0, 2.0),
+        (TrainConfig(init_k_cbf=2.0, platoon=robust), 10.0, 2.0),
+        (TrainConfig(init_k_cbf=2.0, init_k_cav=4.0, platoon=robust), 4.0, 2.0),
+        (TrainConfig(init_k_cav=4.0), 4.0, 1.0),
+    ]
+    for cfg, k_cav, k_f in cases:
+        h = ppo_train.hyper(cfg)
+        assert cfg.init_cav_gain == h.init_k_cav == k_cav
+        theta = safety.init_theta(2, cfg.platoon.dt, h.init_k_cbf, h.init_k_feas, h.init_k_cav)
+        k = cbf.gains(theta, cfg.platoon.dt)
+        np.testing.assert_allclose([k.k_cav, *k.k_followers], [k_cav, k_f, k_f], rtol=1e-5)
 
 
 def test_cli_bad_options_give_one_line_and_exit_code_2(tmp_path, capsys, monkeypatch):
