@@ -6,9 +6,10 @@ every HDV and the head in [-6, 6] m/s^2, perturbed initial states, drivers withi
 heterogeneous ranges, and the CAV's own command ``u_rl`` in [a_min, a_max] (1-s segments
 over the 400-step episode), restarted every 25 generations. The car ahead of the CAV (HDV
 1) is kept within [-b_lead, a_max] (:func:`jaxplatoon.falsify.bounded_lead_space`), the
-robust barrier's one assumption. The safety layer (IPM, the paper's initial gains)
-filters the command with each estimate: the oracle (the true HDV accelerations), the
-nominal (1, 1, 1) model and the learned one (trained online for ``--si-steps`` steps on 64
+robust barrier's one assumption. The safety layer (IPM, the initial gains ``train``
+starts from, ``safety.initial_theta``: the paper's, the robust CAV row's 1/dt) filters
+the command with each estimate: the oracle (the true HDV accelerations), the nominal
+(1, 1, 1) model and the learned one (trained online for ``--si-steps`` steps on 64
 platoons). Rows: the robust barrier (b_lead = 5 m/s^2) with the oracle on ``--episodes``
 episodes and the nominal and learned estimates on ``--estimate-episodes``; on
 ``--sweep-episodes`` each: the paper's barrier with every
@@ -134,7 +135,8 @@ def main() -> None:
 
 NOTES = (
     "{batch} episodes per generation of 400 steps, n = 5; the safety layer's IPM with the "
-    "paper's initial gains; {devices} host device(s). adversary: bounded keeps HDV 1 (the "
+    "initial gains train starts from (the paper's; the robust CAV row's 1/dt, gamma = 1); "
+    "{devices} host device(s). adversary: bounded keeps HDV 1 (the "
     "car ahead of the CAV) within [-b_lead, a_max], unbounded lets it brake to -6 m/s^2 "
     "like every other vehicle. h_c is the row's barrier (robust: h_r, docs/method.md; "
     "paper: s_c - tau v_c). violations: steps with a feasible QP and h_c >= -1e-4 m "

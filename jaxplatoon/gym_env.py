@@ -209,9 +209,7 @@ class SafetyFilter(gym.ActionWrapper):
         if not isinstance(base, PlatoonEnv):
             raise TypeError(f"SafetyFilter wraps a PlatoonEnv, got {type(base).__name__}")
         p = base.params
-        self.theta_cbf = (
-            safety.init_theta(p.n - 1 - p.cav, p.dt) if theta_cbf is None else theta_cbf
-        )
+        self.theta_cbf = safety.initial_theta(p) if theta_cbf is None else theta_cbf
         act = safety.make_safe_action(method)
 
         def filt(theta, u, state, params):

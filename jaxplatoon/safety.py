@@ -181,6 +181,14 @@ def init_theta(n_followers: int, dt=0.1, k_cbf=1.0, k_feas=10.0, k_cav=None) -> 
     return cbf.init_cbf_params(n_followers, dt, k_cbf, k_feas, k_cav)
 
 
+def initial_theta(params) -> cbf.CBFParams:
+    """theta_cbf before training for a layer on ``params``: the paper's initial gains, the
+    CAV row's the barrier's own (:data:`jaxplatoon.barriers.BARRIERS`; the robust one's
+    1/dt), as ``train`` initialises it."""
+    k_cav = barriers.barrier(params).init_k_cav(params.dt)
+    return init_theta(params.n - 1 - params.cav, params.dt, k_cav=k_cav)
+
+
 def gain_summary(theta_cbf: cbf.CBFParams, dt, cav: int | None = None) -> dict:
     """Every gain theta_cbf stands for, as scalars to log: ``k_cav``, ``k_feas`` and, when
     the CAV's index ``cav`` is given, each follower's ``k_<vehicle>`` (e.g. ``k_3``)."""
@@ -277,7 +285,8 @@ def safe_policy(
 
     Args:
       base: anything :func:`jaxplatoon.controllers.as_policy` accepts.
-      theta_cbf: :class:`~jaxplatoon.cbf.CBFParams` (default: the paper's initial gains).
+      theta_cbf: :class:`~jaxplatoon.cbf.CBFParams` (default: :func:`initial_theta`, the
+        paper's initial gains with the barrier's own CAV gain).
       estimator: a :class:`jaxplatoon.si.Estimator` (default: the oracle, the true HDV
         accelerations) and ``si_state``, its state for this platoon.
       method, followers, slack_weight: as :func:`safety_filter`.
@@ -300,9 +309,7 @@ def safe_policy(
 
     def policy(key, obs, state, params):
         u_rl, extras = base_policy(key, obs, state, params)
-        theta = theta_cbf
-        if theta is None:
-            theta = init_theta(params.n - 1 - params.cav, params.dt)
+        theta = initial_theta(params) if theta_cbf is None else theta_cbf
         f_hat = predict(si_state, state, params)
         u, info = safe_action(
             theta,

@@ -1,0 +1,211 @@
+"""Where XLA compile time goes: the programs a user's commands compile, and their parts.
+
+Every program is traced, lowered and compiled cold: the persistent compilation cache is
+off and JAX's in-memory caches are cleared before each of ``--repeats`` rounds, and the
+best round is kept. Per program: trace, lowering and XLA compile seconds, the StableHLO
+text's size (kB) and the optimised HLO's instruction count.
+
+- the trainers' programs, what ``train`` compiles: the chunk of ``updates_per_chunk``
+  updates of ppo, safe_rl and safe_rl_si (``--preset``, default fast);
+- the parts of safe_rl_si's update: the environment step, the safety layer's forward pass
+  and its VJP, the SI step (``observe``), one rollout step (both layer passes, the SI step,
+  actor and critic), the PPO loss and its gradient on one minibatch, GAE over the rollout,
+  and the whole update;
+- the evaluation program of ``evaluate`` (one controller over the training scenario and
+  every case, :func:`jaxplatoon.rollout.simulate`) and one falsifier search program
+  (random search of the CAV's barrier, :func:`jaxplatoon.falsify.search`), both for the
+  untrained safe_rl_si policy of the preset.
+
+``--tag`` names the code measured (e.g. ``before`` and ``after`` a change); rows of other
+tags in ``results/compile_profile.json`` are kept, and the table puts each program's tags
+side by side with the ratio to the first.
+
+Run: ``python benchmarks/compile_profile.py [--tag after] [--preset fast] [--repeats 3]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from functools import partial
+
+import jax
+
+jax.config.update("jax_enable_compilation_cache", False)  # cold: every compile is real
+
+import jax.numpy as jnp  # noqa: E402
+from _common import RESULTS, machine, save  # noqa: E402
+
+from jaxplatoon import env, falsify, rollout, si  # noqa: E402
+from jaxplatoon.evaluation import scenario_suite  # noqa: E402
+from jaxplatoon.falsify.search import random_search  # noqa: E402
+from jaxplatoon.ppo import PRESETS  # noqa: E402
+from jaxplatoon.ppo import losses  # noqa: E402
+from jaxplatoon.ppo import train as T  # noqa: E402
+
+TRAINERS = ("ppo", "safe_rl", "safe_rl_si")
+
+
+def cold(fn, args, repeats: int) -> dict:
+    """Trace, lower and compile ``jax.jit(fn)(*args)`` ``repeats`` times from empty caches;
+    the seconds of the round with the least compile time, and the program's sizes."""
+    best = None
+    for _ in range(repeats):
+        jax.clear_caches()
+        t0 = time.perf_counter()
+        traced = jax.jit(fn).trace(*args)
+        t1 = time.perf_counter()
+        lowered = traced.lower()
+        t2 = time.perf_counter()
+        compiled = lowered.compile()
+        t3 = time.perf_counter()
+        row = {"trace_s": t1 - t0, "lower_s": t2 - t1, "compile_s": t3 - t2}
+        if best is None or row["compile_s"] < best["compile_s"]:
+            best = row
+    hlo = compiled.as_text()
+    best["total_s"] = best["trace_s"] + best["lower_s"] + best["compile_s"]
+    best["stablehlo_kB"] = len(lowered.as_text()) / 1e3
+    best["hlo_instructions"] = len(re.findall(r"^\s+\S+ = ", hlo, re.MULTILINE))
+    return best
+
+
+def trainer_programs(preset: str):
+    """``(program, fn, args)`` of each trainer's chunk."""
+    for controller in TRAINERS:
+        cfg = PRESETS[preset].replace(controller=controller)
+        init, update = T.make_trainer(cfg)
+        runner = jax.eval_shape(init, jax.random.key(0))
+        size = cfg.updates_per_chunk
+        yield (
+            f"{controller}: train chunk ({size} updates)",
+            T.make_chunk(update, size),
+            (
+                runner,
+                jnp.int32(size),
+            ),
+        )
+
+
+def update_parts(preset: str):
+    """``(program, fn, args)`` of each part of safe_rl_si's update."""
+    cfg = PRESETS[preset].replace(controller="safe_rl_si")
+    c = T.components(cfg)
+    runner = jax.jit(partial(T.init_runner, c))(jax.random.key(0))
+    B, ax, st, ep = cfg.num_envs, T._platoon_axis(c), runner.env_state, runner.env_params
+    layer = T._layer(c, T.runner_hyper(c, runner))
+    f_hat = jax.vmap(
+        lambda s, p, m: c.estimator.predict(m, s, p), in_axes=(0, ax, c.estimator.platoon_axis)
+    )(st, ep, runner.si_state)
+    keys = jax.random.split(jax.random.key(1), B)
+
+    def forward(theta, a):
+        one = lambda a, s, f, p: layer(theta, a, s, f, p)[0]  # noqa: E731
+        return jax.vmap(one, in_axes=(0, 0, 0, ax))(a, st, f_hat, ep)
+
+    vjp = jax.grad(lambda theta, a: forward(theta, a).sum(), argnums=(0, 1))
+    x, y = jax.vmap(lambda s, v, p: si.transitions(s, v, v, p), in_axes=(0, 0, ax))(st.s, st.v, ep)
+    observe = partial(c.estimator.observe, jax.random.key(2))
+    roll = jax.jit(lambda r: jax.lax.scan(lambda r, k: T.env_step(c, r, k), r, keys[:8]))
+    _, traj = roll(runner)  # 8 steps: the minibatch and GAE need data of the right shapes
+    mb_size = B * cfg.num_steps // cfg.num_minibatches
+    traj = jax.tree.map(lambda v: jnp.resize(v, (cfg.num_steps, *v.shape[1:])), traj)
+    adv, targets = losses.gae(traj, cfg.gamma, cfg.gae_lambda)
+    mb = jax.tree.map(lambda v: v.reshape((-1, *v.shape[2:]))[:mb_size], (traj, adv, targets))
+    ep_mb = ep if ax is None else jax.tree.map(lambda v: v[jnp.arange(mb_size) % B], ep)
+    loss_grad = jax.value_and_grad(partial(T.loss_fn, c, c.hyper), has_aux=True)
+    u = jnp.zeros((B,))
+    step = jax.vmap(env.step, in_axes=(0, 0, 0, ax))
+    yield "environment step", step, (keys, st, u, ep)
+    yield "safety layer forward", forward, (runner.agent["cbf"], u)
+    yield "safety layer VJP", vjp, (runner.agent["cbf"], u)
+    yield "SI observe", observe, (runner.si_state, x, y, jnp.ones((B,), bool))
+    yield "rollout step", lambda r, k: T.env_step(c, r, k, r.env_params), (runner, keys[0])
+    yield "PPO loss and its gradient", loss_grad, (runner.agent, *mb, ep_mb)
+    yield "GAE", partial(losses.gae, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda), (traj,)
+    yield "whole update", partial(T.update, c), (runner,)
+
+
+def evaluation_programs(preset: str):
+    """``(program, fn, args)`` of the evaluation and the falsifier's search."""
+    cfg = PRESETS[preset].replace(controller="safe_rl_si")
+    init, _ = T.make_trainer(cfg)
+    runner = jax.jit(init)(jax.random.key(0))
+    policy = T.trained_policy(T.PolicyParts(runner.agent, runner.si_state), cfg)
+    key4 = jax.random.key(4)
+    base = env.make_params(cfg.platoon)
+    dists = list(scenario_suite().values())
+    params = env.scenario_batch(base, dists)
+    keys = jax.random.split(jax.random.key(3), len(dists))
+    sim = partial(rollout.simulate, policy, batched_params=True)
+    yield "evaluate: the cases of one controller", sim, (params, keys)
+    prob = falsify.problem(policy, base, cfg.platoon)
+    tasks = falsify.objectives(prob)["h_cav"]
+    tasks = jax.tree.map(lambda v: v[None], tasks)
+    search = jax.vmap(lambda k, t: random_search(prob, k, t, 256))
+    yield "falsify: random search, 256 episodes", search, (jax.random.split(key4, 1), tasks)
+
+
+PROGRAMS = (trainer_programs, update_parts, evaluation_programs)
+
+
+def table_rows(rows: list[dict]) -> list[dict]:
+    """One row per program: each tag's trace + lower and compile seconds, the first tag's
+    ratio to the last, and the last tag's sizes."""
+    tags = list(dict.fromkeys(r["tag"] for r in rows))
+    out = []
+    for program in dict.fromkeys(r["program"] for r in rows):
+        by = {r["tag"]: r for r in rows if r["program"] == program}
+        row = {"program": program}
+        for t in tags:
+            r = by.get(t)
+            row[f"{t} trace+lower s"] = None if r is None else r["trace_s"] + r["lower_s"]
+            row[f"{t} compile s"] = None if r is None else r["compile_s"]
+        first, last = by.get(tags[0]), by.get(tags[-1])
+        if len(tags) > 1 and first and last:
+            row[f"{tags[0]} / {tags[-1]} total"] = first["total_s"] / last["total_s"]
+        row["StableHLO kB"] = by[list(by)[-1]]["stablehlo_kB"]
+        row["HLO instructions"] = by[list(by)[-1]]["hlo_instructions"]
+        out.append(row)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--tag", default="now", help="the name of the code measured")
+    ap.add_argument("--preset", default="fast", choices=sorted(PRESETS))
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--only", default="", help="measure only programs containing this text")
+    args = ap.parse_args()
+    path = RESULTS / "compile_profile.json"
+    old = json.loads(path.read_text())["rows"] if path.is_file() else []
+    rows = [r for r in old if r["tag"] != args.tag]
+    for programs in PROGRAMS:
+        for name, fn, fn_args in programs(args.preset):
+            if args.only not in name:
+                continue
+            row = {"tag": args.tag, "preset": args.preset, "program": name}
+            row.update(cold(fn, fn_args, args.repeats))
+            rows.append(row)
+            print({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()})
+    table = table_rows(rows)
+    save(
+        "compile_profile",
+        machine(),
+        table,
+        list(table[0]),
+        notes=(
+            f"Cold compiles (no persistent cache, in-memory caches cleared), best of "
+            f"{args.repeats}, {args.preset} preset; tags: "
+            + ", ".join(dict.fromkeys(r["tag"] for r in rows))
+            + ". Trace+lower and XLA compile seconds per tag; sizes of the last tag."
+        ),
+    )
+    (RESULTS / "compile_profile.json").write_text(
+        json.dumps({"machine": machine(), "rows": rows}, indent=1)
+    )
+
+
+if __name__ == "__main__":
+    main()
