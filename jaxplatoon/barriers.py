@@ -16,14 +16,16 @@ table, chosen by ``PlatoonConfig.barrier`` (``EnvParams.barrier``):
 
   the smallest gap ahead of the CAV, less ``d0``, if from now on the car ahead brakes at
   ``b_lead`` and the CAV at ``B``. The rows ask that the next state keep
-  ``h_r(x') >= (1 - gamma) h_r(x)`` (CAV row, ``gamma = k_cav dt``) and ``h_r(x') >= 0``
-  (feasibility row) for *every* acceleration of the car ahead in ``[-b_lead, inf)``; both
-  are upper bounds on u in closed form (:func:`robust_terms`). From any state with
-  ``h_r >= 0``, braking at ``a_min`` meets both, and the state stays in the safe set:
-  the proof is in ``docs/method.md`` ("A barrier robust to the car ahead").
+  ``h_r(x') >= T_gamma(h_r(x))`` (:func:`robust_target`: ``(1 - gamma) h + gamma MARGIN``
+  above ``MARGIN``, ``h`` below it; CAV row ``gamma = k_cav dt``, feasibility row 1) for
+  *every* acceleration of the car ahead in ``[-b_lead, inf)``; both are upper bounds on u
+  in closed form (:func:`robust_terms`). From any state braking at ``a_min`` meets both,
+  and a state in the safe set stays there: the proof is in ``docs/method.md`` ("A barrier
+  robust to the car ahead").
 
 The CAV row's gain starts at ``1/dt`` for the robust barrier (``gamma = 1``, the row is
-then the one-step shield ``h_r(x') >= 0``, as RSS acts only at its safe distance), not at
+then the one-step shield ``h_r(x') >= min(h_r, MARGIN)``, as RSS acts only at its safe
+distance), not at
 the paper's 1/s (``TrainConfig.init_k_cav`` sets it). Its safe set already assumes the car
 ahead brakes at ``b_lead`` from now on, so along that worst case ``h_r`` falls by about
 ``dt v_c (1 + u/B)`` a step, and a row of gain ``gamma`` lets the CAV hold its speed only
@@ -44,12 +46,13 @@ import jax.numpy as jnp
 from jaxplatoon import cbf
 from jaxplatoon.config import BARRIERS as BARRIER_NAMES
 
-# m/s^2: a robust bound within this below a_min is a_min. At the safe set's boundary
-# braking at a_min meets the rows exactly (the bound equals a_min); float32 round-off of
-# bounds built from speeds of ~30 m/s divided by dt is ~1e-5 m/s^2, and a state that
-# round-off puts 1e-7 m outside the set (h_r = -1e-7, a CAV standing d0 behind a stopped
-# car ahead) has a bound 1e-5 m/s^2 below a_min.
-ROUND_OFF = 1e-3
+# m: float32 round-off of h_r. Its terms are distances of up to ~100 m (ulp ~1e-5 m), so a
+# row that a_min meets exactly in exact arithmetic may miss by a few 1e-5 m: a bound whose
+# row a_min misses by at most ROUND_OFF is a_min (the QP stays feasible), and the rows hold
+# h_r at MARGIN above S's boundary once it is there, so that the round-off a state riding
+# the boundary gathers over a braking (<= 60 steps of ~1e-5 m) cannot take it below 0.
+ROUND_OFF = 1e-4
+MARGIN = 1e-2
 
 
 def braking_distance(v, decel, dt):
@@ -95,22 +98,32 @@ def robust_h(s, v, params):
 
 def _speed_bound(budget, v_c, B, params):
     """The bound on u from ``D_B(v_c') <= budget`` with ``v_c' = max(0, v_c + dt u)``;
-    below ``a_min`` (infeasible) when ``budget < 0``, where no speed is small enough."""
+    below ``a_min`` (infeasible) when ``budget < 0``, where no speed is small enough, and
+    ``a_min`` itself where braking at ``a_min`` misses the row by at most ``ROUND_OFF``."""
     dt, a_min = params.dt, params.a_min
     ub = (max_speed_for(budget, B, dt) - v_c) / dt
     ub = jnp.where(budget >= 0.0, ub, a_min + budget / (dt * dt))
-    return jnp.where((ub < a_min) & (ub >= a_min - ROUND_OFF), a_min, ub)
+    miss = braking_distance(jnp.maximum(v_c + dt * a_min, 0.0), B, dt) - budget
+    return jnp.where((ub < a_min) & (miss <= ROUND_OFF), a_min, ub)
+
+
+def robust_target(h, gamma):
+    """``T(h) = h - gamma max(0, h - MARGIN)``: what the row asks of ``h_r(x')``. ``T(h) <=
+    h``, which braking at a_min always reaches; above MARGIN it is the discrete-time CBF
+    ``(1 - gamma) h + gamma MARGIN``, so ``{h_r >= MARGIN}`` is invariant as well as S."""
+    return h - gamma * jnp.maximum(h - MARGIN, 0.0)
 
 
 def robust_terms(s, v, f_hat, k: cbf.CBFGains, params, followers: bool = True) -> cbf.CBFTerms:
     """The QP terms of the robust barrier: the paper's follower rows
     (:func:`jaxplatoon.cbf.cbf_terms`), with the CAV and feasibility rows
 
-        u <= (V(R_gamma) - v_c) / dt,  R_gamma = s_c' - d0 - (1 - gamma) h_r + D_b(v_l^-),
+        u <= (V(R_gamma) - v_c) / dt,  R_gamma = s_c' - d0 - T_gamma(h_r) + D_b(v_l^-),
 
     ``V = max_speed_for(., B)``, ``s_c' = s_c + dt (v_{c-1} - v_c)`` (the next gap, which u
     cannot change), ``v_l^- = max(0, v_{c-1} - dt b_lead)`` (the slowest next speed of the
-    car ahead), ``gamma = k_cav dt`` for the CAV row and 1 for the feasibility row."""
+    car ahead), ``T_gamma`` :func:`robust_target`, ``gamma = k_cav dt`` for the CAV row and
+    1 for the feasibility row."""
     t = paper_terms(s, v, f_hat, k, params, followers)
     c, dt, b = params.cav, params.dt, params.b_lead
     B = cav_braking(params.a_min, b)
@@ -118,11 +131,10 @@ def robust_terms(s, v, f_hat, k: cbf.CBFGains, params, followers: bool = True) -
     v_lead_min = jnp.maximum(v[c - 1] - dt * b, 0.0)
     budget = s[c] + dt * (v[c - 1] - v[c]) - params.standstill_gap
     budget = budget + braking_distance(v_lead_min, b, dt)
-    gamma = k.k_cav * dt
     return t._replace(
         h_cav=h,
-        ub_cbf=_speed_bound(budget - (1.0 - gamma) * h, v[c], B, params),
-        ub_feas=_speed_bound(budget, v[c], B, params),
+        ub_cbf=_speed_bound(budget - robust_target(h, k.k_cav * dt), v[c], B, params),
+        ub_feas=_speed_bound(budget - robust_target(h, 1.0), v[c], B, params),
     )
 
 

@@ -87,7 +87,7 @@ def one_step():
         return {
             "h": info.h_cav,
             "h_next": barriers.robust_h(nxt.s, nxt.v, p),
-            "decayed": (1.0 - gamma) * info.h_cav,
+            "target": barriers.robust_target(info.h_cav, gamma),
             "infeasible": info.infeasible,
             "lower_bound": jnp.minimum(terms.ub_cbf, terms.ub_feas),
             "s_next": nxt.s[2],
@@ -99,15 +99,17 @@ def one_step():
 @given(_case())
 @SETTINGS
 def test_robust_barrier_is_feasible_and_invariant_for_every_lead_braking_within_bound(one_step, c):
+    """Anywhere (inside S or not) braking at a_min meets the hard rows, and the next h_r is
+    at least the rows' target T(h_r) (>= 0 from inside S; outside it, no worse)."""
     s, v, u_rl, raw, share, b_lead = c
     f = jnp.float32
     out = one_step(jnp.asarray(s, f), jnp.asarray(v, f), f(u_rl), f(raw), f(share), f(b_lead))
-    if float(out["h"]) < 0:  # outside the safe set: nothing is claimed
-        return
     assert not bool(out["infeasible"])  # braking at a_min meets every hard row
     assert float(out["lower_bound"]) >= -5.0  # a_min = -5 itself is admissible
-    assert float(out["h_next"]) >= float(out["decayed"]) - TOL
-    assert float(out["s_next"]) >= 2.0 - TOL  # h_r >= 0 keeps the standstill gap
+    assert float(out["h_next"]) >= float(out["target"]) - TOL
+    if float(out["h"]) >= 0:  # from inside the safe set
+        assert float(out["h_next"]) >= -TOL and float(out["s_next"]) >= 2.0 - TOL
+        assert float(out["target"]) >= min(float(out["h"]), barriers.MARGIN) - 1e-6
 
 
 def test_invariance_is_not_vacuous_on_the_boundary_the_layer_holds(one_step):
@@ -130,7 +132,8 @@ def test_invariance_is_not_vacuous_on_the_boundary_the_layer_holds(one_step):
 def test_round_off_at_standstill_leaves_the_layer_feasible():
     """The CAV standing d0 behind a stopped car ahead, a float32 ulp inside or outside the
     safe set (the state the guarantee's adversary reached): braking is admissible, not an
-    infeasible QP; a real shortfall (0.3 m/s there) still is."""
+    infeasible QP. Outside S by a real shortfall (0.3 m/s there: the CAV will stop 3 cm
+    inside d0) the rows ask only that h_r not fall, which braking at -3 m/s^2 meets."""
     p = _params()
     k = cbf.gains(cbf.init_cbf_params(2), p.dt)
     stopped = jnp.zeros(5, jnp.float32)
@@ -141,7 +144,33 @@ def test_round_off_at_standstill_leaves_the_layer_feasible():
         assert not bool(cbf.is_infeasible(t)), gap
         assert float(cbf.upper_bound(t)) >= -5.0
     s = jnp.full(5, 20.0, jnp.float32).at[2].set(2.0)
-    assert bool(cbf.is_infeasible(barriers.robust_terms(s, stopped.at[2].set(0.3), stopped, k, p)))
+    t = barriers.robust_terms(s, stopped.at[2].set(0.3), stopped, k, p)
+    assert float(t.h_cav) == pytest.approx(-0.03, abs=1e-5)
+    assert not bool(cbf.is_infeasible(t))
+    assert float(cbf.upper_bound(t)) == pytest.approx(-3.0, abs=1e-4)
+
+
+def test_the_rows_hold_a_margin_against_round_off_once_there():
+    """Above MARGIN the CAV row is the discrete-time CBF of h_r - MARGIN: a state at h_r =
+    MARGIN riding the worst case (car ahead at -b_lead, the command at a_max) stays at
+    MARGIN step after step, so float32 round-off (~1e-5 m a step) never reaches S's edge."""
+    p = _params()
+    theta = safety.initial_theta(p)
+    k = cbf.gains(theta, p.dt)
+    v = jnp.full(5, 25.0, jnp.float32)
+    gap = barriers.MARGIN + 2.0  # h_r = MARGIN at equal speeds
+    state = jp.EnvState(s=jnp.full(5, 20.0).at[2].set(gap), v=v, t=jnp.int32(0))
+    lead = Profile(jnp.arange(5) == 1, jnp.full((5, 1), -5.0), 1000)
+    pd = p.replace(disturbance=lead)
+
+    def step(state, _):
+        u, info = safety.safe_action(theta, jnp.float32(5.0), state, jnp.zeros(5), p)
+        nxt, _ = env.transition(state, u, 0.0, pd)
+        return nxt, (info.h_cav, info.infeasible)
+
+    _, (h, infeasible) = jax.lax.scan(step, state, None, 80)  # to a standstill and on
+    assert float(k.k_cav * p.dt) > 0.99 and not bool(np.any(infeasible))
+    np.testing.assert_allclose(np.asarray(h), barriers.MARGIN, atol=1e-4)
 
 
 @pytest.mark.parametrize("method", ["ipm", "qpax"])

@@ -2,8 +2,8 @@
 robust CAV barrier (:mod:`jaxplatoon.barriers`) beside the paper's barrier, on the same
 seeds and budget, and the barrier the numbers choose.
 
-:data:`VARIANTS` lists the barriers: the paper's, and the robust one at b_lead = 5, 6 and
-8 m/s^2. Every one is trained for safe RL without and with SI (the reproduction's
+:data:`VARIANTS` lists the barriers: the paper's, and the robust one at b_lead = 5 and 8
+m/s^2. Every one is trained for safe RL without and with SI (the reproduction's
 training config, its default coupling; seeds 0.. of ``train --seed``), the paper's being
 the reproduction's own runs. Each is scored per seed: the training scenario's return,
 ``|u - mu|`` and row activity, the four case studies (who ran into whom), the S1 and S2
@@ -46,10 +46,9 @@ class Barrier(NamedTuple):
         return "paper" if self.barrier == "paper" else f"robust, b_lead {self.b_lead:g}"
 
 
-VARIANTS = (
+VARIANTS = (  # b_lead 6 is in the guarantee's sweep (benchmarks/guarantee.py) only
     Barrier("paper"),
     Barrier("robust", 5.0),
-    Barrier("robust", 6.0),
     Barrier("robust", 8.0),
 )
 SMOKE_VARIANTS = (Barrier("paper"), Barrier("robust", 5.0))

@@ -315,7 +315,8 @@ def trained_policy(runner, config: TrainConfig):
 
 
 def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
-    """Fresh networks at the initial CBF gains (the paper's {1, ..., 1, 10} by default),
+    """Fresh networks at the initial CBF gains (the paper's {1, ..., 1, 10} by default, the
+    CAV row's the barrier's own: ``TrainConfig.init_cav_gain``),
     reset platoons, a fresh estimator. ``h`` defaults to the config's :func:`hyper`; its
     traced values (a sweep member's) are kept in the runner (:func:`member_values`)."""
     config, pc, B = c.config, c.config.platoon, c.config.num_envs
