@@ -46,12 +46,15 @@ import jax.numpy as jnp
 from jaxplatoon import cbf
 from jaxplatoon.config import BARRIERS as BARRIER_NAMES
 
-# m: float32 round-off of h_r. Its terms are distances of up to ~100 m (ulp ~1e-5 m), so a
-# row that a_min meets exactly in exact arithmetic may miss by a few 1e-5 m: a bound whose
-# row a_min misses by at most ROUND_OFF is a_min (the QP stays feasible), and the rows hold
-# h_r at MARGIN above S's boundary once it is there, so that the round-off a state riding
-# the boundary gathers over a braking (<= 60 steps of ~1e-5 m) cannot take it below 0.
-ROUND_OFF = 1e-4
+# m: float32 round-off of h_r. Its terms are distances of up to a few hundred m (ulp up to
+# ~3e-5 m) and a row combines about six of them, so a row that a_min meets exactly in exact
+# arithmetic may come out missed by up to ~2e-4 m (1e-4 m was exceeded once in 1.6e8
+# adversarial steps): a bound whose row a_min misses by at most ROUND_OFF is a_min. The
+# action is the same either way (the infeasible fallback brakes at a_min too); the snap
+# only keeps round-off from being counted as an infeasible QP. The rows hold h_r at MARGIN
+# above S's boundary once it is there, so that the round-off a state riding the boundary
+# gathers over a braking (<= 60 steps of ~1e-5 m) cannot take it below 0.
+ROUND_OFF = 1e-3
 MARGIN = 1e-2
 
 
