@@ -38,12 +38,13 @@ jax.config.update("jax_enable_compilation_cache", False)  # cold: every compile 
 import jax.numpy as jnp  # noqa: E402
 from _common import RESULTS, machine, save  # noqa: E402
 
-from jaxplatoon import env, falsify, rollout, si  # noqa: E402
+from jaxplatoon import env, falsify, si  # noqa: E402
 from jaxplatoon.evaluation import scenario_suite  # noqa: E402
 from jaxplatoon.falsify.search import random_search  # noqa: E402
 from jaxplatoon.ppo import PRESETS  # noqa: E402
 from jaxplatoon.ppo import losses  # noqa: E402
 from jaxplatoon.ppo import train as T  # noqa: E402
+from jaxplatoon.rollout import simulate  # noqa: E402
 
 TRAINERS = ("ppo", "safe_rl", "safe_rl_si")
 
@@ -71,80 +72,87 @@ def cold(fn, args, repeats: int) -> dict:
     return best
 
 
-def trainer_programs(preset: str):
-    """``(program, fn, args)`` of each trainer's chunk."""
+def trainer_programs(base):
+    """``(program, fn, args)`` of each trainer's chunk (args abstract: shapes only)."""
     for controller in TRAINERS:
-        cfg = PRESETS[preset].replace(controller=controller)
+        cfg = base.replace(controller=controller)
         init, update = T.make_trainer(cfg)
         runner = jax.eval_shape(init, jax.random.key(0))
         size = cfg.updates_per_chunk
-        yield (
-            f"{controller}: train chunk ({size} updates)",
-            T.make_chunk(update, size),
-            (
-                runner,
-                jnp.int32(size),
-            ),
-        )
+        name = f"{controller}: train chunk ({size} updates)"
+        yield name, T.make_chunk(update, size), (runner, jnp.int32(size))
 
 
-def update_parts(preset: str):
-    """``(program, fn, args)`` of each part of safe_rl_si's update."""
-    cfg = PRESETS[preset].replace(controller="safe_rl_si")
+def _si_components(base):
+    cfg = base.replace(controller="safe_rl_si")
     c = T.components(cfg)
-    runner = jax.jit(partial(T.init_runner, c))(jax.random.key(0))
-    B, ax, st, ep = cfg.num_envs, T._platoon_axis(c), runner.env_state, runner.env_params
-    layer = T._layer(c, T.runner_hyper(c, runner))
-    f_hat = jax.vmap(
-        lambda s, p, m: c.estimator.predict(m, s, p), in_axes=(0, ax, c.estimator.platoon_axis)
-    )(st, ep, runner.si_state)
-    keys = jax.random.split(jax.random.key(1), B)
+    return cfg, c, jax.eval_shape(partial(T.init_runner, c), jax.random.key(0))
 
-    def forward(theta, a):
+
+def update_parts(base):
+    """``(program, fn, args)`` of each part of safe_rl_si's update (args abstract)."""
+    cfg, c, runner = _si_components(base)
+    B, ax, st, ep = cfg.num_envs, T._platoon_axis(c), runner.env_state, runner.env_params
+    shape = jax.eval_shape
+
+    def forward(theta, a, st, f_hat, ep):
+        layer = T._layer(c, c.hyper)
         one = lambda a, s, f, p: layer(theta, a, s, f, p)[0]  # noqa: E731
         return jax.vmap(one, in_axes=(0, 0, 0, ax))(a, st, f_hat, ep)
 
-    vjp = jax.grad(lambda theta, a: forward(theta, a).sum(), argnums=(0, 1))
-    x, y = jax.vmap(lambda s, v, p: si.transitions(s, v, v, p), in_axes=(0, 0, ax))(st.s, st.v, ep)
-    observe = partial(c.estimator.observe, jax.random.key(2))
-    roll = jax.jit(lambda r: jax.lax.scan(lambda r, k: T.env_step(c, r, k), r, keys[:8]))
-    _, traj = roll(runner)  # 8 steps: the minibatch and GAE need data of the right shapes
+    f_hat = jax.ShapeDtypeStruct((B, cfg.platoon.n), jnp.float32)
+    u = jax.ShapeDtypeStruct((B,), jnp.float32)
+    keys = shape(lambda: jax.random.split(jax.random.key(1), B))
+    vjp = jax.grad(lambda theta, a, *rest: forward(theta, a, *rest).sum(), argnums=(0, 1))
+    layer_args = (runner.agent["cbf"], u, st, f_hat, ep)
+    x, y = shape(jax.vmap(lambda s, v, p: si.transitions(s, v, v, p), in_axes=(0, 0, ax)),
+                 st.s, st.v, ep)  # fmt: skip
+    mask = jax.ShapeDtypeStruct((B,), jnp.bool_)
+    step_keys = shape(lambda: jax.random.split(jax.random.key(1), cfg.num_steps))
+    roll = lambda r, k: jax.lax.scan(lambda r, k: T.env_step(c, r, k), r, k)[1]  # noqa: E731
+    traj = shape(roll, runner, step_keys)
+    adv, targets = shape(partial(losses.gae, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda), traj)
     mb_size = B * cfg.num_steps // cfg.num_minibatches
-    traj = jax.tree.map(lambda v: jnp.resize(v, (cfg.num_steps, *v.shape[1:])), traj)
-    adv, targets = losses.gae(traj, cfg.gamma, cfg.gae_lambda)
-    mb = jax.tree.map(lambda v: v.reshape((-1, *v.shape[2:]))[:mb_size], (traj, adv, targets))
-    ep_mb = ep if ax is None else jax.tree.map(lambda v: v[jnp.arange(mb_size) % B], ep)
+
+    def minibatch(v):
+        return jax.ShapeDtypeStruct((mb_size, *v.shape[2:]), v.dtype)
+
+    mb = jax.tree.map(minibatch, (traj, adv, targets))
+    ep_mb = ep if ax is None else jax.tree.map(lambda v: minibatch(v[None]), ep)
     loss_grad = jax.value_and_grad(partial(T.loss_fn, c, c.hyper), has_aux=True)
-    u = jnp.zeros((B,))
-    step = jax.vmap(env.step, in_axes=(0, 0, 0, ax))
-    yield "environment step", step, (keys, st, u, ep)
-    yield "safety layer forward", forward, (runner.agent["cbf"], u)
-    yield "safety layer VJP", vjp, (runner.agent["cbf"], u)
-    yield "SI observe", observe, (runner.si_state, x, y, jnp.ones((B,), bool))
-    yield "rollout step", lambda r, k: T.env_step(c, r, k, r.env_params), (runner, keys[0])
+    yield "environment step", jax.vmap(env.step, in_axes=(0, 0, 0, ax)), (keys, st, u, ep)
+    yield "safety layer forward", forward, layer_args
+    yield "safety layer VJP", vjp, layer_args
+    yield "SI observe", c.estimator.observe, (runner.key, runner.si_state, x, y, mask)
+    yield "rollout step", lambda r, k: T.env_step(c, r, k, r.env_params), (runner, runner.key)
     yield "PPO loss and its gradient", loss_grad, (runner.agent, *mb, ep_mb)
     yield "GAE", partial(losses.gae, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda), (traj,)
     yield "whole update", partial(T.update, c), (runner,)
 
 
-def evaluation_programs(preset: str):
-    """``(program, fn, args)`` of the evaluation and the falsifier's search."""
-    cfg = PRESETS[preset].replace(controller="safe_rl_si")
-    init, _ = T.make_trainer(cfg)
-    runner = jax.jit(init)(jax.random.key(0))
-    policy = T.trained_policy(T.PolicyParts(runner.agent, runner.si_state), cfg)
-    key4 = jax.random.key(4)
-    base = env.make_params(cfg.platoon)
-    dists = list(scenario_suite().values())
-    params = env.scenario_batch(base, dists)
-    keys = jax.random.split(jax.random.key(3), len(dists))
-    sim = partial(rollout.simulate, policy, batched_params=True)
-    yield "evaluate: the cases of one controller", sim, (params, keys)
-    prob = falsify.problem(policy, base, cfg.platoon)
-    tasks = falsify.objectives(prob)["h_cav"]
-    tasks = jax.tree.map(lambda v: v[None], tasks)
-    search = jax.vmap(lambda k, t: random_search(prob, k, t, 256))
-    yield "falsify: random search, 256 episodes", search, (jax.random.split(key4, 1), tasks)
+def evaluation_programs(base):
+    """``(program, fn, args)`` of the evaluation and the falsifier's search, for the
+    policy of a safe_rl_si runner (its agent and SI state are the programs' arguments)."""
+    cfg, c, runner = _si_components(base)
+    parts = T.PolicyParts(runner.agent, runner.si_state)
+    params = env.scenario_batch(env.make_params(cfg.platoon), list(scenario_suite().values()))
+    S = jax.tree.leaves(params)[0].shape[0]
+    keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(3), S))
+
+    def evaluate(parts, params, keys):
+        policy = T.trained_policy(parts, cfg)
+        return simulate(policy, params, keys, batched_params=True)[1]
+
+    yield "evaluate: the cases of one controller", evaluate, (parts, params, keys)
+    pol = partial(T.trained_policy, config=cfg)
+    prob = falsify.problem(pol, env.make_params(cfg.platoon), cfg.platoon, args=parts)
+    tasks = jax.tree.map(lambda v: v[None], falsify.objectives(prob)["h_cav"])
+
+    def search(parts, keys, tasks):
+        return jax.vmap(lambda k, t: random_search(prob.member(parts), k, t, 256))(keys, tasks)
+
+    one_key = jax.eval_shape(lambda: jax.random.split(jax.random.key(4), 1))
+    yield "falsify: random search, 256 episodes", search, (parts, one_key, tasks)
 
 
 PROGRAMS = (trainer_programs, update_parts, evaluation_programs)
@@ -182,7 +190,7 @@ def main():
     old = json.loads(path.read_text())["rows"] if path.is_file() else []
     rows = [r for r in old if r["tag"] != args.tag]
     for programs in PROGRAMS:
-        for name, fn, fn_args in programs(args.preset):
+        for name, fn, fn_args in programs(PRESETS[args.preset]):
             if args.only not in name:
                 continue
             row = {"tag": args.tag, "preset": args.preset, "program": name}

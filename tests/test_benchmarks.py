@@ -14,6 +14,7 @@ from jaxplatoon.ppo import train as T
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 report = importlib.import_module("report")  # an import error fails here, never skips
 update_profile = importlib.import_module("update_profile")
+compile_profile = importlib.import_module("compile_profile")
 
 TINY = TrainConfig(num_envs=4, num_steps=8, total_timesteps=64, update_epochs=1, num_minibatches=2)
 
@@ -38,3 +39,14 @@ def test_report_flop_counts_trace():
 
     row = report.controller_flops("safe_rl_si", cfg=TINY, flops=flops)
     assert len(traced) == 2 and row["flops_per_transition"] > 0
+
+
+def test_compile_profile_programs_trace():
+    """Every program the compile profile compiles traces at a tiny size, from abstract
+    inputs (the benchmark builds none of its inputs by running anything)."""
+    names = []
+    for programs in compile_profile.PROGRAMS:
+        for name, fn, args in programs(TINY):
+            assert jax.tree.leaves(jax.eval_shape(fn, *args)), name
+            names.append(name)
+    assert len(names) == len(set(names)) == 3 + 8 + 2
