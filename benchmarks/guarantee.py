@@ -101,7 +101,8 @@ def main() -> None:
     # throughput: the same generations on one device and split over every device
     for split in [False, True] if devices > 1 else [False]:
         r = falsify.guarantee(
-            jp.make_params(), jax.random.key(0), batch=args.batch, split=split,
+            jp.make_params(jp.PlatoonConfig(barrier="paper")), jax.random.key(0),
+            batch=args.batch, split=split,
             episodes=args.throughput_generations * args.batch,
         )  # fmt: skip
         row = {"run": f"throughput, {devices if split else 1} device(s)", "barrier": "paper"}

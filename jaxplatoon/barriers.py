@@ -6,7 +6,8 @@ table, chosen by ``PlatoonConfig.barrier`` (``EnvParams.barrier``):
 
 - ``"paper"``: ``h_c = s_c - tau v_c`` with the feasibility row driven by the estimated
   acceleration of the car ahead (:func:`jaxplatoon.cbf.cbf_terms`).
-- ``"robust"``: a discrete-time barrier that needs no estimate of the car ahead, only its
+- ``"robust"`` (the default, chosen by the reproduction's "Robust to the car ahead"): a
+  discrete-time barrier that needs no estimate of the car ahead, only its
   stated braking bound ``b_lead`` (m/s^2). With the exact braking distance of this
   simulator's explicit-Euler update (the speed floor at 0),
   ``D_b(v) = dt sum_{k>=0} max(0, v - k dt b)``, the CAV's braking ``B = min(-a_min,
@@ -58,17 +59,18 @@ ROUND_OFF = 1e-3
 MARGIN = 1e-2
 
 
-def braking_distance(v, decel, dt):
+def braking_distance(v, decel, dt, xp=jnp):
     """The distance a vehicle at speed ``v`` covers while braking at ``decel`` under this
     simulator's update (``x += dt v``, then ``v = max(0, v - dt decel)``) until it stops:
     ``D(v) = dt sum_{k>=0} max(0, v - k dt decel)``, in closed form
     ``dt^2 decel (n + 1)(x - n/2)`` with ``x = v / (dt decel)``, ``n = floor(x)``.
 
+    ``xp`` is the array namespace (NumPy for a config's check, before JAX may start).
     Continuous, piecewise linear and increasing in ``v >= 0`` (slope ``dt (n + 1)``), so
     convex; ``v^2 / (2 decel) + v dt / 2 <= D(v) <= that + dt^2 decel / 8``.
     """
-    x = jnp.maximum(v, 0.0) / (dt * decel)
-    n = jnp.floor(x)
+    x = xp.maximum(v, 0.0) / (dt * decel)
+    n = xp.floor(x)
     return dt * dt * decel * (n + 1.0) * (x - 0.5 * n)
 
 
@@ -188,12 +190,11 @@ def barrier_values(s, v, params):
 def equilibrium_margin(platoon) -> float:
     """``h_r`` (m) at the platoon's equilibrium, every spacing ``s_star`` and speed
     ``v_star``: where it is not positive, the robust barrier's safe set leaves out the
-    state every episode starts from."""
-    import jax
+    state every episode starts from. In NumPy: a config is checked when it is built, also
+    at import time, before JAX may start (``use_host_devices`` must come first)."""
+    import numpy as np
 
-    from jaxplatoon.env import equilibrium, make_params
-
-    with jax.ensure_compile_time_eval():  # a config may be built inside a trace
-        p = make_params(platoon.replace(barrier="paper", heterogeneous=False))
-        eq = equilibrium(p)
-        return float(robust_h(eq.s, eq.v, p))
+    B = min(-platoon.a_min, platoon.b_lead)
+    s, v, dt = platoon.s_star, platoon.v_star, platoon.dt
+    end = s + braking_distance(v, platoon.b_lead, dt, np) - braking_distance(v, B, dt, np)
+    return float(min(s, end) - platoon.standstill_gap)

@@ -186,10 +186,11 @@ class PlatoonConfig:
     head_noise_std: float = 2.0  # m/s^2, std of the head's random-walk acceleration
     init_noise: float = 0.0  # std of the initial spacing (m) and speed (m/s) perturbation
     reward: RewardConfig = field(default_factory=RewardConfig)
-    # The safety layer's CAV barrier (one of BARRIERS; files written before the field
-    # existed used the paper's), the braking bound of the car ahead the robust barrier
-    # assumes (m/s^2) and the gap it keeps at standstill (m)
-    barrier: str = field(default="paper", metadata={"optional": True})
+    # The safety layer's CAV barrier (one of BARRIERS), the braking bound of the car ahead
+    # the robust barrier assumes (m/s^2) and the gap it keeps at standstill (m). The robust
+    # barrier is the default, chosen by the reproduction's "Robust to the car ahead"
+    # (results/REPORT.md); files written before the field existed used the paper's.
+    barrier: str = field(default="robust", metadata={"optional": True, "missing": "paper"})
     b_lead: float = field(default=5.0, metadata={"optional": True})
     standstill_gap: float = field(default=2.0, metadata={"optional": True})
 

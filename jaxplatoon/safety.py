@@ -114,7 +114,7 @@ def safety_filter(
     Example:
       >>> import jax, jaxplatoon as jp
       >>> from jaxplatoon import cbf, safety
-      >>> p = jp.make_params(); st = jp.equilibrium(p)
+      >>> p = jp.make_params(jp.PlatoonConfig(barrier="paper")); st = jp.equilibrium(p)
       >>> st = st.replace(s=st.s.at[2].set(5.0))          # CAV close behind its leader
       >>> k = cbf.gains(cbf.init_cbf_params(2), p.dt)
       >>> u, info = safety.safety_filter(3.0, st, jax.numpy.zeros(5), k, p)

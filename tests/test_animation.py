@@ -9,13 +9,17 @@ from PIL import Image
 
 from jaxplatoon import animation, cli, env
 from jaxplatoon.analysis import case_study
+from jaxplatoon.barriers import barrier_values
 from jaxplatoon.cbf import cbf_values
+from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
 from jaxplatoon.scenarios import case_studies
 
+PAPER = PlatoonConfig(barrier="paper")  # the paper's barrier: the frame reads its h_c
+
 
 def _study(policy="car_following", steps=30, scenario="S2_hdv3_surges"):
-    params = env.scenario_params(env.make_params(), case_studies()[scenario])
+    params = env.scenario_params(env.make_params(PAPER), case_studies()[scenario])
     return params, jax.device_get(case_study(as_policy(policy), params, jax.random.key(0), steps))
 
 
@@ -85,8 +89,10 @@ def test_the_gymnasium_adapter_renders_the_animation_frame():
         e.step(np.array([0.5], np.float32))
     frame = e.render()
     p = e.params
+    h_c, h_f = barrier_values(e.state.s, e.state.v, p)  # the default (robust) barrier's
+    h = np.concatenate([np.reshape(h_c, 1), np.asarray(h_f)])
     want = animation.frame_image(e.state.s, e.state.v, p.cav, float(p.tau),
-                                 t=0.5, u=0.5)  # fmt: skip
+                                 t=0.5, u=0.5, h=h)  # fmt: skip
     np.testing.assert_array_equal(frame, want)
 
 

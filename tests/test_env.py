@@ -12,7 +12,8 @@ import jaxplatoon as jp
 from jaxplatoon.car_following import idm_params, ovm_params
 from jaxplatoon.rollout import H_TOL
 
-CFG = jp.PlatoonConfig()
+# the paper's barrier (h_c = s_c - tau v_c): these tests check its rows; the default is robust
+CFG = jp.PlatoonConfig(barrier="paper")
 
 
 def test_ovm_known_values():
@@ -65,7 +66,7 @@ def test_one_step_from_equilibrium_is_exact_to_1e6():
 
 
 def test_reward_terms_at_known_states():
-    params = jp.make_params()
+    params = jp.make_params(CFG)
     eq = jp.equilibrium(params)
     terms = jax.jit(jp.reward_terms)(eq, params)
     assert all(float(v) == 0.0 for v in terms.values())
@@ -134,7 +135,7 @@ def test_heterogeneous_params_vmap_over_platoons():
 
 
 def test_same_key_same_trajectory_and_different_key_differs():
-    params = jp.make_params()
+    params = jp.make_params(CFG)
     t1, _ = jp.simulate("car_following", params, jax.random.key(7), num_platoons=4, steps=100)
     t2, _ = jp.simulate("car_following", params, jax.random.key(7), num_platoons=4, steps=100)
     t3, _ = jp.simulate("car_following", params, jax.random.key(8), num_platoons=4, steps=100)
@@ -182,7 +183,7 @@ def _numpy_s1(vehicle, decel, steps=400, n=5, cav=2):
 
 @pytest.mark.parametrize("vehicle", [0, 1])
 def test_s1_car_following_matches_numpy_reimplementation(vehicle):
-    params = jp.scenario_params(jp.make_params(), jp.brake_ahead(vehicle=vehicle, decel=4.0))
+    params = jp.scenario_params(jp.make_params(CFG), jp.brake_ahead(vehicle=vehicle, decel=4.0))
     traj, m = jp.simulate("car_following", params, jax.random.key(0), num_platoons=1)
     s_ref, v_ref = _numpy_s1(vehicle, 4.0)
     np.testing.assert_allclose(traj.v[0], v_ref, atol=2e-3)
@@ -196,7 +197,7 @@ def test_s1_car_following_matches_numpy_reimplementation(vehicle):
 def test_an_override_beyond_the_actuator_limit_is_applied_unclipped():
     """HDV 1 brakes at 6 m/s^2 (beyond a_min = -5) for 2.5 s: it decelerates at 6, as the
     NumPy platoon does, while the car-following reactions behind it stay saturated at -5."""
-    params = jp.scenario_params(jp.make_params(), jp.brake_ahead(vehicle=1, decel=6.0))
+    params = jp.scenario_params(jp.make_params(CFG), jp.brake_ahead(vehicle=1, decel=6.0))
     traj, _ = jp.simulate("car_following", params, jax.random.key(0))
     np.testing.assert_allclose(traj.a[0, :25, 1], -6.0)
     np.testing.assert_allclose(traj.v[0, 25, 1], 15.0 - 15.0, atol=1e-4)
@@ -212,7 +213,7 @@ def test_grid_windows_are_whole_steps_with_the_odd_step_active(duration):
     """A grid cell of T seconds: k = round(T / dt) steps, ceil(k/2) active then the rest
     holding, then the HDV's own model again."""
     k = round(duration / 0.1)
-    params = jp.scenario_params(jp.make_params(), jp.grid_cell(1, 3.0, duration, -1.0))
+    params = jp.scenario_params(jp.make_params(CFG), jp.grid_cell(1, 3.0, duration, -1.0))
     # one rollout length for every duration (and test_s2_surge_profile): one compilation
     traj, _ = jp.simulate("zero", params, jax.random.key(0))
     a1 = np.asarray(traj.a[0, :, 1])
@@ -223,7 +224,7 @@ def test_grid_windows_are_whole_steps_with_the_odd_step_active(duration):
 
 
 def test_s2_surge_profile():
-    params = jp.scenario_params(jp.make_params(), jp.surge_behind(vehicle=3, accel=1.0))
+    params = jp.scenario_params(jp.make_params(CFG), jp.surge_behind(vehicle=3, accel=1.0))
     traj, _ = jp.simulate("zero", params, jax.random.key(0))
     np.testing.assert_allclose(traj.v[0, 40, 3], 19.0, atol=1e-4)  # +1 m/s^2 for 4 s
     np.testing.assert_allclose(traj.v[0, 80, 3], 19.0, atol=1e-4)  # held 4 s
@@ -257,7 +258,7 @@ def test_truncation_at_time_limit():
 
 
 def test_observation_finite_on_extreme_states():
-    params = jp.make_params()
+    params = jp.make_params(CFG)
     st = jp.EnvState(
         s=jnp.array([0.0, -5.0, 1e4, 0.0, 3.0]),
         v=jnp.array([0.0, 30.0, 0.0, 0.0, 1.0]),
@@ -270,7 +271,7 @@ def test_observation_finite_on_extreme_states():
 
 
 def test_no_retracing_across_calls():
-    params = jp.make_params()
+    params = jp.make_params(CFG)
 
     @jax.jit
     @chex.assert_max_traces(n=1)
@@ -336,7 +337,7 @@ def test_simulate_does_not_retrace_for_the_same_controller():
         traces.append(1)  # runs once per trace, never per step
         return 0.0
 
-    p = jp.make_params()
+    p = jp.make_params(CFG)
     _, m1 = jp.simulate(controller, p, jax.random.key(0), num_platoons=2, steps=5)
     _, m2 = jp.simulate(controller, p, jax.random.key(1), num_platoons=2, steps=5)
     assert len(traces) == 1
@@ -374,7 +375,7 @@ def test_evaluation_rows_are_the_simulations_of_each_scenario_on_its_own():
 
 def test_rollout_metrics_on_a_hand_built_trajectory():
     """Every metric against values worked out by hand (n = 3, CAV at 1, tau = 0.3, v* = 15)."""
-    p = jp.make_params(jp.PlatoonConfig(n=3, cav=1))
+    p = jp.make_params(jp.PlatoonConfig(n=3, cav=1, barrier="paper"))
     s = jnp.array([[0, 20, 20], [0, 10, 20], [0, 2, 20], [0, 20, 3], [0, 20, 20]], jnp.float32)
     v = jnp.stack([jnp.full(5, 10.0), jnp.full(5, 10.0), jnp.full(5, 13.0)], axis=1)
     traj = jp.Trajectory(

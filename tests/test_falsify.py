@@ -13,7 +13,9 @@ import jaxplatoon as jp
 from jaxplatoon import cli, falsify
 from jaxplatoon.scenarios import Profile
 
-PARAMS = jp.make_params()
+# the paper's barrier (h_c = s_c - tau v_c): these tests check its rows; the default is robust
+PAPER = jp.PlatoonConfig(barrier="paper")
+PARAMS = jp.make_params(PAPER)
 
 
 def _as_profile(d, n=5):

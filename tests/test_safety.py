@@ -9,7 +9,9 @@ import pytest
 import jaxplatoon as jp
 from jaxplatoon import cbf, safety, testing
 
-PARAMS = jp.make_params()
+# the paper's barrier (h_c = s_c - tau v_c): these tests check its rows; the default is robust
+PAPER = jp.PlatoonConfig(barrier="paper")
+PARAMS = jp.make_params(PAPER)
 NF = 2
 
 

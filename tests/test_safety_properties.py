@@ -13,7 +13,9 @@ from hypothesis import strategies as st
 import jaxplatoon as jp
 from jaxplatoon import cbf, safety
 
-PARAMS = jp.make_params()
+# the paper's barrier (h_c = s_c - tau v_c): these tests check its rows; the default is robust
+PAPER = jp.PlatoonConfig(barrier="paper")
+PARAMS = jp.make_params(PAPER)
 N, NF = 5, 2
 SETTINGS = settings(
     max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]

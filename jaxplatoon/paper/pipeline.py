@@ -47,10 +47,11 @@ from jaxplatoon.rollout import rollout
 from jaxplatoon.scenarios import case_studies
 
 REGIONS = analysis.REGIONS
+PLATOON = robust.PAPER_PLATOON
 POPULATIONS = {
-    "identical OVM": PlatoonConfig(),
-    "heterogeneous OVM": PlatoonConfig(heterogeneous=True),
-    "IDM": PlatoonConfig(model="idm"),
+    "identical OVM": PLATOON,
+    "heterogeneous OVM": PLATOON.replace(heterogeneous=True),
+    "IDM": PLATOON.replace(model="idm"),
 }
 
 
@@ -59,7 +60,7 @@ class ReproduceConfig:
     """Budgets of one reproduction; :data:`FULL` is the paper's, :data:`SMOKE` a tiny one
     that exercises every stage (the test suite runs it)."""
 
-    train: TrainConfig = PRESETS["paper"]
+    train: TrainConfig = PRESETS["paper"].replace(platoon=PLATOON)
     seeds: int = 5
     magnitudes: tuple = tuple(analysis.REGION_MAGNITUDES)
     durations: tuple = tuple(analysis.REGION_DURATIONS)
@@ -89,6 +90,7 @@ SMOKE = ReproduceConfig(
         num_minibatches=2,
         qp_method="exact",
         updates_per_chunk=3,
+        platoon=PLATOON,
     ),
     seeds=2,
     magnitudes=(0.0, 3.0, 6.0),
@@ -176,7 +178,7 @@ def _per_seed(fn, runner, config: TrainConfig | None):
 def _case_studies(policies, rc: ReproduceConfig) -> dict:
     """Every controller in every case of :func:`jaxplatoon.scenarios.case_studies`: one
     vmapped call per controller."""
-    base = env.make_params()
+    base = env.make_params(PLATOON)
     studies = case_studies()
     ps = env.scenario_batch(base, studies.values())
     out = {}
@@ -194,7 +196,7 @@ def _case_studies(policies, rc: ReproduceConfig) -> dict:
 
 def _regions(policies, rc: ReproduceConfig) -> dict:
     """The S1 and S2 safety regions of every controller: one vmapped call per controller."""
-    base = env.make_params()
+    base = env.make_params(PLATOON)
     out = {}
     for name, (runner, cfg) in policies.items():
 
@@ -286,7 +288,7 @@ def _si_comparison(rc: ReproduceConfig) -> dict:
     from jaxplatoon import si
     from jaxplatoon.si.evaluate import predictions, train_online
 
-    pc = PlatoonConfig()
+    pc = PLATOON
     params = env.make_params(pc)
     pos = si.positions(pc.n, pc.cav)
     out = {"positions": list(pos)}
@@ -460,7 +462,7 @@ def _analyses_stage(trained: dict, rc: ReproduceConfig, report) -> dict:
         "regions": _regions(policies, rc),
         "statistics": _statistics(policies, rc),
         "si": _si_comparison(rc),
-        "curves": _curves(trained, env.make_params().episode_steps),
+        "curves": _curves(trained, env.make_params(PLATOON).episode_steps),
         "worst_case": _worst_case(policies, rc, report),
     }
 

@@ -148,7 +148,9 @@ def robust_section(metrics: dict) -> list[str]:
         "",
         *verdicts,
         "",
-        f"The criteria choose: **{doc['chosen']}**.",
+        f"The criteria choose: **{doc['chosen']}**. The library's default barrier "
+        "(`PlatoonConfig.barrier`) follows this choice; every other section of this report "
+        "reproduces the paper's method, with the paper's barrier.",
         "",
         "![robust barrier](figures/robust.png)",
         "",

@@ -33,6 +33,9 @@ from jaxplatoon.safety import row_names
 from jaxplatoon.scenarios import case_studies
 
 CONTROLLERS = ("safe_rl", "safe_rl_si")
+# The reproduction's platoon: the paper's, with its barrier (the library's default barrier is
+# the robust one, which this section chose), so that its claims stay the paper method's.
+PAPER_PLATOON = PlatoonConfig(barrier="paper")
 
 
 class Barrier(NamedTuple):
@@ -81,7 +84,7 @@ def min_norm_by_seed(runner, cfg, steps: int, s: Settings, key=17, targets=None,
     minimum-norm collisions (:func:`jaxplatoon.falsify.min_norm`, overrides over the
     safety regions' longest window): a list of ``{vehicle: {norm: Collision or None}}``
     with the problem it searched."""
-    base = env.make_params(PlatoonConfig() if cfg is None else cfg.platoon)
+    base = env.make_params(PAPER_PLATOON if cfg is None else cfg.platoon)
     space = falsify.SearchSpace(window_s=falsify.MIN_NORM_WINDOW_S)
     if cfg is None:
         prob = falsify.problem("car_following", base, space=space, steps=steps)

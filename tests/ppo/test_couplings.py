@@ -110,7 +110,7 @@ def test_the_correction_penalty_gradient_reaches_the_actor():
     (float64), on states where the CAV CBF binds (mu_s = const, so the penalty pulls mu
     towards it) and where a follower CBF binds (soft: mu_s moves with mu)."""
     with jax.enable_x64(True):
-        p = jp.make_params()
+        p = jp.make_params(jp.PlatoonConfig(barrier="paper"))
         eq = jp.equilibrium(p)
         states = [
             eq.replace(s=eq.s.at[2].set(4.0)),  # the CAV too close: its CBF binds
@@ -212,7 +212,7 @@ def test_active_rows_on_hand_built_states():
     and commands +3; a follower CBF when that follower closes in; the lower actuator bound
     and both follower CBFs for a command of -8 at equilibrium; nothing for +0.5 there; and
     without a layer only the actuator rows."""
-    p = jp.make_params()
+    p = jp.make_params(jp.PlatoonConfig(barrier="paper"))
     eq = jp.equilibrium(p)
     k = cbf.gains(cbf.init_cbf_params(2), p.dt)
     names = safety.row_names(p.n, p.cav)
@@ -258,8 +258,10 @@ def test_diagnostics_of_a_hand_built_rollout():
     np.testing.assert_allclose(float(d["active_follower_3"]), 0.0)
     np.testing.assert_allclose(float(d["mean_spacing_2"]), 13.0)
     np.testing.assert_allclose(float(d["mean_spacing_3"]), 20.0)
-    for key in ("k_cav", "k_3", "k_4"):
+    for key in ("k_3", "k_4"):
         np.testing.assert_allclose(float(d[key]), 1.0, rtol=1e-5)  # the initial gains
+    # the robust barrier's (the default) CAV row starts at 1/dt, its shield form
+    np.testing.assert_allclose(float(d["k_cav"]), 10.0, rtol=1e-5)
     np.testing.assert_allclose(float(d["k_feas"]), 10.0, rtol=1e-5)
     obs0 = jnp.zeros(9)
     want = ppo_train.Actor().apply(agent["actor"], obs0, -5.0, 5.0)

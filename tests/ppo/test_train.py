@@ -39,10 +39,11 @@ def _leaves_equal(a, b):
 
 @pytest.mark.parametrize("qp", ["ipm", "exact"])
 def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
-    cfg = SMALL.replace(qp_method=qp)
+    paper = jp.PlatoonConfig(barrier="paper")  # its CAV gain is learnable (not saturated)
+    cfg = SMALL.replace(qp_method=qp, platoon=paper)
     init, _ = make_trainer(cfg)
     params = jax.jit(init)(jax.random.key(0)).agent
-    p = jp.make_params()
+    p = jp.make_params(paper)
     f_hat = jnp.zeros(5)
 
     safe_action = safety.make_safe_action(qp)
@@ -364,12 +365,13 @@ def test_the_cav_rows_initial_gain_is_the_barriers_own_unless_given():
     """``init_k_cav`` 0: the paper barrier's CAV gain starts at ``init_k_cbf`` (the followers'),
     the robust barrier's at 1/dt (its one-step shield form, gamma = 1); a value given wins.
     The initial theta_cbf holds the gain, and the followers keep ``init_k_cbf``."""
-    robust = jp.PlatoonConfig(barrier="robust")
+    robust, paper = jp.PlatoonConfig(barrier="robust"), jp.PlatoonConfig(barrier="paper")
     cases = [  # (config, the CAV's initial gain, the followers')
-        (TrainConfig(init_k_cbf=2.0), 2.0, 2.0),
+        (TrainConfig(init_k_cbf=2.0, platoon=paper), 2.0, 2.0),
+        (TrainConfig(init_k_cbf=2.0), 10.0, 2.0),  # the default barrier is the robust one
         (TrainConfig(init_k_cbf=2.0, platoon=robust), 10.0, 2.0),
         (TrainConfig(init_k_cbf=2.0, init_k_cav=4.0, platoon=robust), 4.0, 2.0),
-        (TrainConfig(init_k_cav=4.0), 4.0, 1.0),
+        (TrainConfig(init_k_cav=4.0, platoon=paper), 4.0, 1.0),
     ]
     for cfg, k_cav, k_f in cases:
         h = ppo_train.hyper(cfg)
