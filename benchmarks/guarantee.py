@@ -88,6 +88,21 @@ def runs(args):
     return out
 
 
+def merged(rows: list, examples: dict) -> tuple[list, dict]:
+    """The saved table's rows with ``rows`` in place of those of the same run, barrier,
+    b_lead, adversary and estimate, and the saved examples updated with ``examples``."""
+
+    def key(r):
+        return tuple(r.get(k) for k in ("run", "barrier", "b_lead", "adversary", "estimate"))
+
+    new = {key(r): r for r in rows}
+    saved = json.loads((RESULTS / "guarantee.json").read_text())["rows"]
+    out = [new.pop(key(r), r) for r in saved] + list(new.values())
+    path = RESULTS / "guarantee_examples.json"
+    old = json.loads(path.read_text()) if path.is_file() else {}
+    return out, old | examples
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=10**6, help="robust, oracle estimate")
@@ -96,10 +111,15 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=8192)
     ap.add_argument("--throughput-generations", type=int, default=8)
     ap.add_argument("--si-steps", type=int, default=2000)
+    ap.add_argument(
+        "--only", default="", help="comma-separated estimates: rerun only the robust "
+        "guarantee rows of these (e.g. nominal,learned) and merge them into the saved table",
+    )  # fmt: skip
     args = ap.parse_args()
     meta, devices, rows, examples = machine(), jax.device_count(), [], {}
+    only = tuple(e for e in args.only.split(",") if e)
     # throughput: the same generations on one device and split over every device
-    for split in [False, True] if devices > 1 else [False]:
+    for split in ([False, True] if devices > 1 else [False]) if not only else []:
         r = falsify.guarantee(
             jp.make_params(jp.PlatoonConfig(barrier="paper")), jax.random.key(0),
             batch=args.batch, split=split,
@@ -110,6 +130,10 @@ def main() -> None:
     print(rows, flush=True)
     layer_of = layers(args.si_steps)
     for run, barrier, b_lead, adversary, estimates, episodes in runs(args):
+        if only:
+            if (run, barrier, adversary) != ("guarantee", "robust", "bounded"):
+                continue
+            estimates = tuple(e for e in estimates if e in only)
         pc = jp.PlatoonConfig(barrier=barrier, b_lead=b_lead)
         space = falsify.SearchSpace(cav_command=True)
         space = falsify.bounded_lead_space(pc, space) if adversary == "bounded" else space
@@ -124,6 +148,8 @@ def main() -> None:
             head = {"run": run, "barrier": barrier, "b_lead": b_lead, "adversary": adversary}
             rows.append(head | {"estimate": name} | {k: r[v] for k, v in COLUMNS.items()})
     RESULTS.mkdir(parents=True, exist_ok=True)
+    if only:  # the saved rows and examples, these rows replaced
+        rows, examples = merged(rows, examples)
     (RESULTS / "guarantee_examples.json").write_text(json.dumps(examples, indent=1))
     save(
         "guarantee",
