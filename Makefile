@@ -18,7 +18,7 @@ reproduce: $(STAMP)
 	$(PY) -m jaxplatoon reproduce $(ARGS)
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 -q --doctest-modules jaxplatoon tests
+	$(PY) -m pytest -n 2 --dist loadgroup -q --doctest-modules jaxplatoon tests
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py

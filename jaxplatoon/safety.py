@@ -230,6 +230,24 @@ def safe_action(theta_cbf: cbf.CBFParams, u, state, f_hat, params, method: str =
     return safety_filter(u, state, f_hat, k, params, method=method, **options)
 
 
+def mean_then_sample(action, theta_cbf, mu, sample, state, f_hat, params, **options):
+    """The layer ``action`` at the actor's mean ``mu``, then at the action ``sample(mu_s)``
+    drawn around its safe mean: ``(mu_s, info_mean, a, u, info)``, ``u`` the layer's
+    answer at ``a = sample(mu_s)``.
+
+    Both solves run as the two trips of one ``lax.scan``, so a compiled program holds the
+    layer's graph once instead of twice (the rollout's and a trained policy's two passes
+    were the largest part of their programs; the values are the same)."""
+
+    def trip(u_in, first):
+        u_out, info = action(theta_cbf, u_in, state, f_hat, params, **options)
+        return jnp.where(first, sample(u_out), u_in), (u_in, u_out, info)
+
+    _, (u_in, u_out, info) = jax.lax.scan(trip, jnp.asarray(mu), jnp.array([True, False]))
+    first, second = (jax.tree.map(lambda x, i=i: x[i], info) for i in (0, 1))
+    return u_out[0], first, u_in[1], u_out[1], second
+
+
 def no_safety_layer(theta_cbf, u, state, f_hat, params, method=None, slack_weight=None):
     """The identity filter (PPO without a safety layer): ``u`` saturated to the actuator box,
     with the same :class:`SafetyInfo` fields (nothing infeasible, no slack). A non-finite

@@ -5,6 +5,13 @@ Many tests compile the same trainer or filter graphs (each ``train_run`` call ji
 chunk function, each subprocess compiles afresh); the cache compiles each distinct graph
 once. Cached executables are the same binaries, so results are unchanged. The folder is
 under ``.pytest_cache`` (ignored by git); delete it to start cold.
+
+Each test worker runs JAX on one CPU device (``JAX_NUM_CPU_DEVICES=1``, which the CLI's
+:func:`jaxplatoon.use_host_devices` keeps as a count the user set): otherwise a test that
+calls ``cli.main`` first would give its worker two devices, and every later test there
+would compile and run the member-split programs of two devices instead of the ones the
+other worker (and the cache) holds. The tests of two devices start subprocesses of their
+own.
 """
 
 import os
@@ -12,5 +19,6 @@ from pathlib import Path
 
 _CACHE = Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax_compilation_cache"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
+os.environ.setdefault("JAX_NUM_CPU_DEVICES", "1")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")

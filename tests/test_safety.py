@@ -330,3 +330,31 @@ def test_a_far_off_follower_row_does_not_loosen_the_cav_row():
     assert not bool(info.infeasible)
     assert float(u) <= float(t.ub_cbf) + 1e-5
     np.testing.assert_allclose(float(u), float(u_exact), atol=1e-5)
+
+
+def test_mean_then_sample_is_the_layer_at_the_mean_then_at_the_sample():
+    """The two solves of :func:`safety.mean_then_sample` (one traced layer, two scan trips)
+    equal two calls of the layer, under jit and vmap, on states where the rows bind."""
+    action = safety.make_safe_action("ipm")
+    theta = safety.initial_theta(PARAMS)
+    states = [_state(s_c=s_c) for s_c in (4.0, 8.0, 12.0, 30.0)]
+    st = jax.tree.map(lambda *x: jnp.stack(x), *states)
+    mu = jnp.array([3.0, -1.0, 2.5, 0.5])
+    noise = jnp.array([0.4, -0.2, 1.5, -3.0])
+    f_hat = jnp.zeros((4, PARAMS.n))
+
+    def both(mu, z, st, f):
+        return safety.mean_then_sample(action, theta, mu, lambda m: m + z, st, f, PARAMS)
+
+    mu_s, info_mean, a, u, info = jax.jit(jax.vmap(both))(mu, noise, st, f_hat)
+
+    def two_calls(mu, z, st, f):
+        m_s, i_m = action(theta, mu, st, f, PARAMS)
+        u, i = action(theta, m_s + z, st, f, PARAMS)
+        return m_s, i_m, m_s + z, u, i
+
+    want = jax.jit(jax.vmap(two_calls))(mu, noise, st, f_hat)
+    mine = jax.tree.leaves((mu_s, info_mean, a, u, info))
+    for got, ref in zip(mine, jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+    assert bool(jnp.any(jnp.abs(u - a) > 1e-2))  # the layer corrected some sample

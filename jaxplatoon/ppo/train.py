@@ -302,8 +302,9 @@ def trained_policy(runner, config: TrainConfig):
         del key
         f_hat = c.estimator.predict(si_state, state, env_params)
         mu = Actor().apply(agent["actor"], obs, env_params.a_min, env_params.a_max)
-        mu_s, info_mean = c.safe_action(agent["cbf"], mu, state, f_hat, env_params)
-        u, info = c.safe_action(agent["cbf"], mu_s, state, f_hat, env_params)
+        _, info_mean, _, u, info = safety.mean_then_sample(
+            c.safe_action, agent["cbf"], mu, lambda mu_s: mu_s, state, f_hat, env_params
+        )  # the safe mean, passed through the layer again
         return u, {
             "infeasible": info.infeasible,
             "u_safe": u - mu,  # the layer's correction of the actor's mean
@@ -371,12 +372,18 @@ def env_step(
 
     def act(k, obs, state, ep, models):
         f_hat = c.estimator.predict(models, state, ep)
-        mu, mu_s = policy_mean(frozen, obs, state.s, state.v, f_hat, ep, layer)
-        a = mu_s + sigma * jax.random.normal(k, ())
-        # the authors' code clips the sample to the actuator box before scoring it
-        a = _where(h.store_executed, jnp.clip(a, ep.a_min, ep.a_max), a)
+        mu = Actor().apply(frozen["actor"], obs, ep.a_min, ep.a_max)
+        z = jax.random.normal(k, ())
+
+        def sample(mu_s):  # the authors' code clips it to the actuator box before scoring it
+            a = mu_s + sigma * z
+            return _where(h.store_executed, jnp.clip(a, ep.a_min, ep.a_max), a)
+
+        # the safe mean, then the executed action: the sample through the layer again
+        mu_s, _, a, u, info = safety.mean_then_sample(
+            layer, frozen["cbf"], mu, sample, state, f_hat, ep
+        )
         logp = distrax.Normal(mu_s, sigma).log_prob(a)
-        u, info = layer(frozen["cbf"], a, state, f_hat, ep)  # executed: a second pass
         value = Critic().apply(agent["critic"], obs)
         stored = _where(h.store_executed, u, a)  # authors: the executed action, a's log-prob
         active = safety.active_rows(info)

@@ -69,17 +69,34 @@ def test_the_report_refuses_incomplete_inputs_and_writes_nothing(tmp_path):
     assert not (tmp_path / "REPORT.md").exists()
 
 
-def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_path):
+# The two tests below share one smoke reproduction (the robust stage's paper rows are its
+# runs), so they run on one test worker (``--dist loadgroup``). Each compiles dozens of
+# programs: their limit is above the suite's 600 s, for slower machines than this one.
+SMOKE_GROUP = (pytest.mark.xdist_group("smoke_reproduction"), pytest.mark.timeout(1800))
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """``make reproduce ARGS=--smoke`` without the robust stage, killed in training after
+    its first chunk of updates (as an interruption would) and run again: ``(folder,
+    ReproduceConfig, metrics, log)``."""
+    out, log = tmp_path_factory.mktemp("smoke"), []
+    rc = dataclasses.replace(reproduce.SMOKE, barriers=())
+    si_cfg = rc.train.replace(controller="safe_rl_si")
+    si_dir = out / "runs" / "safe_rl_si"
+    assert reproduce._train_one(si_cfg, rc.seeds, si_dir, log.append, stop_after_updates=3) is None
+    metrics = reproduce.reproduce(out, rc, report=log.append)
+    return out, rc, metrics, log
+
+
+@SMOKE_GROUP[0]
+@SMOKE_GROUP[1]
+def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(smoke):
     """``make reproduce ARGS=--smoke``: every stage at a tiny budget. A reproduction killed
     in training resumes from its last checkpoint, its seed 1 is ``train --seed 1`` bit for
     bit, and a second run reuses the trained controllers instead of training them again."""
-    # the robust barrier's stage has a test of its own (test_robust_stage_...), run beside
-    log, rc = [], dataclasses.replace(reproduce.SMOKE, barriers=())
-    si_cfg = rc.train.replace(controller="safe_rl_si")
-    si_dir = tmp_path / "runs" / "safe_rl_si"
-    # killed after its first chunk of updates (as an interruption would)
-    assert reproduce._train_one(si_cfg, rc.seeds, si_dir, log.append, stop_after_updates=3) is None
-    metrics = reproduce.reproduce(tmp_path, rc, report=log.append)
+    tmp_path, rc, metrics, log = smoke
+    log = list(log)
     assert any("resumed" in line and "update 3/6" in line for line in log), log
     figures = {
         "training_reward.png",
@@ -146,18 +163,22 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(tmp_pa
     assert (ppo_dir / "status.json").exists() and any("update 6/6" in line for line in log)
 
 
-def test_robust_stage_trains_both_barriers_on_the_same_seeds_and_reports_them(tmp_path):
-    """ "Robust to the car ahead" at the smoke budget: the paper barrier's row is the
-    training stage's own run (reused when complete), each row has every figure per seed,
-    the robust barrier's guarantee holds, and the section, the figure and the choice are
-    written; adding it to a folder without a reproduction is refused."""
+@SMOKE_GROUP[0]
+@SMOKE_GROUP[1]
+def test_robust_stage_trains_both_barriers_on_the_same_seeds_and_reports_them(smoke):
+    """ "Robust to the car ahead" at the smoke budget, added to the smoke reproduction: the
+    paper barrier's row is the training stage's own run (reused, not trained again), each
+    row has every figure per seed, the robust barrier's guarantee holds, and the section,
+    the figure and the choice are written; adding it to a folder without a reproduction is
+    refused."""
     from jaxplatoon.paper import figures, report
 
-    rc, log = reproduce.SMOKE, []
+    tmp_path, rc, log = smoke[0], reproduce.SMOKE, []
     doc = reproduce._robust_stage(tmp_path, rc, log.append)
     names = [f"safe_rl_si / {b.name}" for b in rc.barriers]
     assert list(doc["rows"]) == names
     assert (tmp_path / "runs" / "safe_rl_si" / "status.json").exists()
+    assert sum("safe_rl_si: reusing the complete run" in line for line in log) == 1, log
     for name in names:
         row = doc["rows"][name]
         assert len(row["return"]) == rc.seeds and set(row["collided"]) == set(row["collides"])

@@ -134,7 +134,8 @@ def test_two_devices_equal_one_device(script):
     """SCRIPT: the platoons, a vmapped sweep's members and the IPM's lanes split, to float
     tolerance; BITWISE: mapped members (padded) and the SI models split, bit for bit."""
     flags = os.environ.get("XLA_FLAGS", "")
-    env = dict(os.environ, XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count=2")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}  # the worker's
+    env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=2"
     r = subprocess.run(
         [sys.executable, "-c", globals()[script]], capture_output=True, text=True, env=env,
         timeout=500,
