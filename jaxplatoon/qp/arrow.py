@@ -258,16 +258,21 @@ def _search(qp: ArrowQP, z, s, refinements: int = 2):
     # each row's feasibility to its own scale: a far-off row (a follower's gap after a
     # collision, |h| ~ 10^3) must not loosen the check of the CAV's row (|h| ~ 1)
     row_tol = eps * (1.0 + jnp.abs(qp.h))
-    active = z > s
-    for it in range(refinements + 1):
+
+    def trip(it, carry):  # a fori_loop body: the closed form is traced (and compiled) once
+        active = carry[0]
         x, y, lam = _equality_solution(qp, active)
         violated = _gx(qp, x, y) > qp.h + row_tol
         negative = lam < -tol
         ok = ~jnp.any(violated | negative, 0) & jnp.isfinite(x) & jnp.all(jnp.isfinite(y), 0)
-        if it < refinements:
-            active = jnp.where(ok, active, (active & ~negative) | violated)
+        refined = jnp.where(ok, active, (active & ~negative) | violated)
+        return jnp.where(it < refinements, refined, active), ok, x, y
+
+    active = z > s
+    zero = jnp.zeros(active.shape[1:], qp.h.dtype)
+    init = (active, jnp.zeros(active.shape[1:], bool), zero, jnp.zeros_like(qp.h))
     # x, y were solved on the final set (the last trip does not change it)
-    return active, ok, x, y
+    return jax.lax.fori_loop(0, refinements + 1, trip, init)
 
 
 def active_set(qp: ArrowQP, z, s, refinements: int = 2):

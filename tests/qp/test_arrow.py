@@ -197,10 +197,10 @@ def test_large_batches_run_block_by_block_with_the_same_solutions(monkeypatch):
         (x, y), info = arrow.solve(qp)
         return x, y, info.iterations, info.converged
 
-    def scans(fn, *args):  # the lengths of every scan in the traced program, nested too
+    def scans(fn, *args):  # the lengths of every lax.map (a scan without a carry), nested too
         def walk(jaxpr):
             for e in jaxpr.eqns:
-                if e.primitive.name == "scan":
+                if e.primitive.name == "scan" and e.params["num_carry"] == 0:
                     yield e.params["length"]
                 for v in e.params.values():
                     for sub in v if isinstance(v, tuple | list) else (v,):
