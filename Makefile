@@ -18,11 +18,11 @@ reproduce: $(STAMP)
 	$(PY) -m jaxplatoon reproduce $(ARGS)
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 --dist loadgroup -q --doctest-modules jaxplatoon tests
+	$(PY) -m pytest -n 2 --dist loadgroup -q --durations=15 --doctest-modules jaxplatoon tests
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
-	@for b in qp_throughput train_throughput memory; do \
+	@for b in qp_throughput train_throughput memory compile_profile; do \
 	  if [ -f benchmarks/$$b.py ]; then $(PY) benchmarks/$$b.py || exit 1; fi; done
 	$(PY) benchmarks/report.py
 

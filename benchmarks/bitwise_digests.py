@@ -151,7 +151,7 @@ def main():
             diffs.setdefault(args.tag, {})[name] = diff
             print(
                 f"{name:24s} {d}  differs from {first}: max abs {diff['max_abs']:.3g}, "
-                f"max rel {diff['max_rel']:.3g}"
+                f"max rel {diff['max_rel']:.3g}, discrete {diff['discrete_differ']:.2g}"
             )
         else:
             print(f"{name:24s} {d}  differs from {first} (its leaves are not kept here)")

@@ -18,7 +18,10 @@ text's size (kB) and the optimised HLO's instruction count.
 
 ``--tag`` names the code measured (e.g. ``before`` and ``after`` a change); rows of other
 tags in ``results/compile_profile.json`` are kept, and the table puts each program's tags
-side by side with the ratio to the first.
+side by side with the ratio to the first. ``--only`` remeasures only the programs whose
+name contains its text, keeping the tag's other rows: a shared machine's speed drifts by
+tens of percent within an hour, so a fair before/after alternates the two trees program
+by program (``--only``, two checkouts on ``PYTHONPATH``) and merges their rows.
 
 Run: ``python benchmarks/compile_profile.py [--tag after] [--preset fast] [--repeats 3]``.
 """
@@ -159,8 +162,8 @@ PROGRAMS = (trainer_programs, update_parts, evaluation_programs)
 
 
 def table_rows(rows: list[dict]) -> list[dict]:
-    """One row per program: each tag's trace + lower and compile seconds, the first tag's
-    ratio to the last, and the last tag's sizes."""
+    """One row per program: each tag's trace + lower and compile seconds and HLO
+    instruction count, and the first tag's total seconds over the last's."""
     tags = list(dict.fromkeys(r["tag"] for r in rows))
     out = []
     for program in dict.fromkeys(r["program"] for r in rows):
@@ -173,8 +176,9 @@ def table_rows(rows: list[dict]) -> list[dict]:
         first, last = by.get(tags[0]), by.get(tags[-1])
         if len(tags) > 1 and first and last:
             row[f"{tags[0]} / {tags[-1]} total"] = first["total_s"] / last["total_s"]
-        row["StableHLO kB"] = by[list(by)[-1]]["stablehlo_kB"]
-        row["HLO instructions"] = by[list(by)[-1]]["hlo_instructions"]
+        for t in tags:
+            r = by.get(t)
+            row[f"{t} HLO instructions"] = None if r is None else r["hlo_instructions"]
         out.append(row)
     return out
 
@@ -188,7 +192,9 @@ def main():
     args = ap.parse_args()
     path = RESULTS / "compile_profile.json"
     old = json.loads(path.read_text())["rows"] if path.is_file() else []
-    rows = [r for r in old if r["tag"] != args.tag]
+    # with --only, the tag's other programs keep their rows (a tag can be measured program by
+    # program, alternating with another tag's code, so both see the machine alike)
+    rows = [r for r in old if r["tag"] != args.tag or args.only not in r["program"]]
     for programs in PROGRAMS:
         for name, fn, fn_args in programs(PRESETS[args.preset]):
             if args.only not in name:
@@ -207,7 +213,7 @@ def main():
             f"Cold compiles (no persistent cache, in-memory caches cleared), best of "
             f"{args.repeats}, {args.preset} preset; tags: "
             + ", ".join(dict.fromkeys(r["tag"] for r in rows))
-            + ". Trace+lower and XLA compile seconds per tag; sizes of the last tag."
+            + ". Trace+lower and XLA compile seconds, and optimised HLO instructions, per tag."
         ),
     )
     (RESULTS / "compile_profile.json").write_text(

@@ -8,7 +8,8 @@ matrix-multiply rate:
 
 - FLOPs per environment transition, from XLA's cost analysis of the compiled programs
   (``compiled.cost_analysis()["flops"]``) of one environment step of all platoons (the
-  policy, both safety-layer passes, the environment, the SI step) and of one minibatch
+  policy, both safety-layer passes: a two-trip scan that XLA counts once, so one pass is
+  counted on its own and added; the environment, the SI step) and of one minibatch
   step (loss through the layer, gradient, Adam), scaled by the paper preset's epochs and
   minibatch size. XLA counts a loop body once, so the IPM counts one iteration (it runs
   about 1.2 on average, ``qp_throughput``'s iterations column) and the rest is exact.
@@ -28,6 +29,7 @@ import time
 from functools import partial
 
 import jax
+import jax.numpy as jnp
 from _common import RESULTS, machine
 from update_profile import flat_data, rollout
 
@@ -42,6 +44,7 @@ TABLES = (
     "update_profile",
     "memory",
     "si_mse",
+    "compile_profile",
 )
 
 
@@ -64,6 +67,16 @@ def _flops(fn, *args) -> float:
     return float(cost["flops"])
 
 
+def _layer_pass(c, r):
+    """One safety-layer pass of every platoon at its state (u = 0, no HDV estimate)."""
+    layer, n = T._layer(c, c.hyper), r.env_state.s.shape[-1]
+
+    def one(state, ep):
+        return layer(r.agent["cbf"], jnp.float32(0.0), state, jnp.zeros((n,)), ep)[0]
+
+    return jax.vmap(one, in_axes=(0, T._platoon_axis(c)))(r.env_state, r.env_params)
+
+
 def controller_flops(controller: str, cfg=None, flops=_flops) -> dict:
     """FLOPs of one environment step (all platoons) and one minibatch step, paper preset
     (or ``cfg``). XLA's count does not depend on the data, so the programs are lowered for
@@ -72,6 +85,9 @@ def controller_flops(controller: str, cfg=None, flops=_flops) -> dict:
     c = T.components(cfg)
     runner = jax.eval_shape(partial(T.init_runner, c), jax.random.key(0))
     step = flops(lambda r, k: T.env_step(c, r, k), runner, jax.random.key(1))
+    # its two layer passes are the two trips of one scan (safety.mean_then_sample), which
+    # XLA counts once: one more pass of every platoon
+    step += flops(partial(_layer_pass, c), runner)
     mb = cfg.batch_size // cfg.num_minibatches
     # one minibatch: the epoch and minibatch loops run once each on mb transitions
     mb_cfg = cfg.replace(num_steps=mb // cfg.num_envs, update_epochs=1, num_minibatches=1)

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from jaxplatoon.ppo import TrainConfig
 from jaxplatoon.ppo import train as T
@@ -15,6 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 report = importlib.import_module("report")  # an import error fails here, never skips
 update_profile = importlib.import_module("update_profile")
 compile_profile = importlib.import_module("compile_profile")
+bitwise_digests = importlib.import_module("bitwise_digests")
 
 TINY = TrainConfig(num_envs=4, num_steps=8, total_timesteps=64, update_epochs=1, num_minibatches=2)
 
@@ -38,7 +40,7 @@ def test_report_flop_counts_trace():
         return 1.0
 
     row = report.controller_flops("safe_rl_si", cfg=TINY, flops=flops)
-    assert len(traced) == 2 and row["flops_per_transition"] > 0
+    assert len(traced) == 3 and row["flops_per_transition"] > 0  # step, a layer pass, update
 
 
 def test_compile_profile_programs_trace():
@@ -50,3 +52,18 @@ def test_compile_profile_programs_trace():
             assert jax.tree.leaves(jax.eval_shape(fn, *args)), name
             names.append(name)
     assert len(names) == len(set(names)) == 3 + 8 + 2
+
+
+def test_digest_differences_are_measured_per_kind_of_leaf():
+    """bitwise_digests.difference: zero for the same leaves; the largest float difference,
+    absolute and relative to the leaf's scale; the share of discrete entries that differ."""
+    a = [np.array([1.0, 2.0, np.inf], np.float32), np.array([True, False, True, True])]
+    assert bitwise_digests.difference(a, a) == {
+        "max_abs": 0.0,
+        "max_rel": 0.0,
+        "discrete_differ": 0.0,
+    }
+    b = [np.array([1.0, 2.5, np.inf], np.float32), np.array([True, True, True, True])]
+    d = bitwise_digests.difference(b, a)
+    assert d["max_abs"] == 0.5 and d["max_rel"] == 0.25 and d["discrete_differ"] == 0.25
+    assert np.isnan(bitwise_digests.difference(a[:1], a)["max_abs"])  # another structure
