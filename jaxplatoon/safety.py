@@ -237,13 +237,16 @@ def mean_then_sample(action, theta_cbf, mu, sample, state, f_hat, params, **opti
 
     Both solves run as the two trips of one ``lax.scan``, so a compiled program holds the
     layer's graph once instead of twice (the rollout's and a trained policy's two passes
-    were the largest part of their programs; the values are the same)."""
+    were the largest part of their programs). The values are those of two calls to float
+    round-off: XLA fuses, and so rounds, the loop's kernels differently."""
+    dtype = jnp.result_type(state.s.dtype, jnp.float32)  # the filter's own (safety_filter)
 
     def trip(u_in, first):
         u_out, info = action(theta_cbf, u_in, state, f_hat, params, **options)
-        return jnp.where(first, sample(u_out), u_in), (u_in, u_out, info)
+        return jnp.where(first, sample(u_out), u_in).astype(dtype), (u_in, u_out, info)
 
-    _, (u_in, u_out, info) = jax.lax.scan(trip, jnp.asarray(mu), jnp.array([True, False]))
+    u0 = jnp.asarray(mu, dtype).reshape(())
+    _, (u_in, u_out, info) = jax.lax.scan(trip, u0, jnp.array([True, False]))
     first, second = (jax.tree.map(lambda x, i=i: x[i], info) for i in (0, 1))
     return u_out[0], first, u_in[1], u_out[1], second
 
