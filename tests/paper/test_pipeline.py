@@ -72,7 +72,8 @@ def test_the_report_refuses_incomplete_inputs_and_writes_nothing(tmp_path):
 # The two tests below share one smoke reproduction (the robust stage's paper rows are its
 # runs), so they run on one test worker (``--dist loadgroup``). Each compiles dozens of
 # programs: their limit is above the suite's 600 s, for slower machines than this one.
-SMOKE_GROUP = (pytest.mark.xdist_group("smoke_reproduction"), pytest.mark.timeout(1800))
+IN_SMOKE_GROUP = pytest.mark.xdist_group("smoke_reproduction")
+SMOKE_LIMIT = pytest.mark.timeout(1800)
 
 
 @pytest.fixture(scope="module")
@@ -89,8 +90,8 @@ def smoke(tmp_path_factory):
     return out, rc, metrics, log
 
 
-@SMOKE_GROUP[0]
-@SMOKE_GROUP[1]
+@IN_SMOKE_GROUP
+@SMOKE_LIMIT
 def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(smoke):
     """``make reproduce ARGS=--smoke``: every stage at a tiny budget. A reproduction killed
     in training resumes from its last checkpoint, its seed 1 is ``train --seed 1`` bit for
@@ -163,8 +164,8 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(smoke)
     assert (ppo_dir / "status.json").exists() and any("update 6/6" in line for line in log)
 
 
-@SMOKE_GROUP[0]
-@SMOKE_GROUP[1]
+@IN_SMOKE_GROUP
+@SMOKE_LIMIT
 def test_robust_stage_trains_both_barriers_on_the_same_seeds_and_reports_them(smoke):
     """ "Robust to the car ahead" at the smoke budget, added to the smoke reproduction: the
     paper barrier's row is the training stage's own run (reused, not trained again), each
