@@ -352,22 +352,12 @@ def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
     )
 
 
-def env_step(
-    c: Components, runner: RunnerState, key, env_params=None
-) -> tuple[RunnerState, Transition]:
-    """One step of every platoon: act through the layer, step, identify online, store.
-
-    ``env_params`` defaults to ``runner.env_params``. :func:`update` passes them in
-    explicitly, so the rollout scan holds them as a loop constant rather than as carried
-    state (XLA can then hoist work on them out of the loop). The runner's
-    :func:`runner_hyper` gives the coupling: what is stored and the reward penalty."""
-    config, B, p_axis = c.config, c.config.num_envs, _platoon_axis(c)
-    agent = runner.agent
-    env_params = runner.env_params if env_params is None else env_params
-    k_act, k_env, k_si = jax.random.split(key, 3)
+def _acting(c: Components, h: Hyper, agent):
+    """``act(key, obs, state, env_params, models)`` of one platoon in the rollout: the safe
+    mean, a sample around it, the executed action through the layer, and what is stored
+    (``h``'s coupling), with the value of ``obs``."""
     sigma = jnp.exp(agent["log_std"])
     frozen = jax.lax.stop_gradient(agent)
-    h = runner_hyper(c, runner)
     layer = _layer(c, h)
 
     def act(k, obs, state, ep, models):
@@ -389,6 +379,24 @@ def env_step(
         active = safety.active_rows(info)
         return f_hat, stored, logp, u, info.infeasible, u - a, info.h_cav, value, mu_s - mu, active
 
+    return act
+
+
+def env_step(
+    c: Components, runner: RunnerState, key, env_params=None
+) -> tuple[RunnerState, Transition]:
+    """One step of every platoon: act through the layer, step, identify online, store.
+
+    ``env_params`` defaults to ``runner.env_params``. :func:`update` passes them in
+    explicitly, so the rollout scan holds them as a loop constant rather than as carried
+    state (XLA can then hoist work on them out of the loop). The runner's
+    :func:`runner_hyper` gives the coupling: what is stored and the reward penalty."""
+    config, B, p_axis = c.config, c.config.num_envs, _platoon_axis(c)
+    agent = runner.agent
+    env_params = runner.env_params if env_params is None else env_params
+    k_act, k_env, k_si = jax.random.split(key, 3)
+    h = runner_hyper(c, runner)
+    act = _acting(c, h, agent)
     f_hat, stored, logp, u, infeasible, u_safe, h_c, value, mean_corr, active = jax.vmap(
         act, in_axes=(0, 0, 0, p_axis, c.estimator.platoon_axis)
     )(jax.random.split(k_act, B), runner.obs, runner.env_state, env_params, runner.si_state)
