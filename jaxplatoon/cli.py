@@ -20,8 +20,8 @@ from typing import NamedTuple
 
 from jaxplatoon import process
 from jaxplatoon.config import BARRIERS, REWARD_PRESETS
-from jaxplatoon.controllers import BUILTIN, LEARNING_CONTROLLERS
-from jaxplatoon.ppo.config import COUPLINGS, PRESETS, TrainConfig
+from jaxplatoon.controllers import BUILTIN, LEARNING_CONTROLLERS, SHIELDS
+from jaxplatoon.ppo.config import COUPLINGS, MULTIPLIERS, PRESETS, TrainConfig
 from jaxplatoon.safety import FILTER_METHODS
 from jaxplatoon.si import ESTIMATORS
 
@@ -45,15 +45,23 @@ CONFIG_OPTIONS = {
     "reward_penalty (the default)",
     "correction_weight": "the weight lambda of the penalty couplings",
     "updates_per_chunk": "updates between checkpoints",
+    "cost_limit": "ppo_lagrangian: the limit on the episode cost (steps with a barrier of "
+    "the layer violated, plus the collision penalty; default 10)",
+    "multiplier": "ppo_lagrangian: how the multiplier learns (gradient: projected ascent; "
+    "pid: the PID Lagrangian)",
+    "multiplier_lr": "ppo_lagrangian: the multiplier's rate of the gradient rule",
+    "multiplier_init": "ppo_lagrangian: the multiplier's initial value",
+    "pid_gains": "ppo_lagrangian: K_p K_i K_d of the PID rule",
 }
 CHOICES = {
     "controller": LEARNING_CONTROLLERS,
     "qp_method": FILTER_METHODS,
     "estimator": ESTIMATORS,
     "coupling": tuple(COUPLINGS),
+    "multiplier": MULTIPLIERS,
 }
 ALIASES = {"qp_method": ("--qp",)}
-METAVARS = {"nominal_alphas": ("A1", "A2", "A3")}
+METAVARS = {"nominal_alphas": ("A1", "A2", "A3"), "pid_gains": ("KP", "KI", "KD")}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -346,36 +354,50 @@ def _add_trained_options(parser, what: str) -> None:
 
 
 def _trained(args):
-    """``(config, policy)`` of ``--run-dir`` or ``--pretrained``; None where neither is
-    given. Both at once is a ``ValueError``."""
+    """``(config, policy)`` of ``--run-dir`` or ``--pretrained``, behind the safety layer
+    where ``--controller`` names a shield (``ppo_shielded``); None where neither is given.
+    Both at once is a ``ValueError``."""
     if args.run_dir is not None and args.pretrained is not None:
         raise ValueError("give --run-dir or --pretrained, not both")
+    shield = getattr(args, "controller", None)
+    shield = shield if shield in SHIELDS else None
     if args.pretrained is not None:
-        return _load_trained(pretrained=args.pretrained)
+        return _load_trained(pretrained=args.pretrained, shield=shield)
     if args.run_dir is not None:
-        return _load_trained(run_dir=args.run_dir)
+        return _load_trained(run_dir=args.run_dir, shield=shield)
+    if shield is not None:
+        raise ValueError(f"{shield} shields a trained actor: give --run-dir or --pretrained")
     return None
 
 
-def _load_trained(run_dir=None, pretrained=None):
-    """``(config, policy)`` of a run directory's newest checkpoint or a shipped name."""
+def _load_trained(run_dir=None, pretrained=None, shield=None):
+    """``(config, policy)`` of a run directory's newest checkpoint or a shipped name; with
+    ``shield`` (a :data:`~jaxplatoon.controllers.SHIELDS` name) its actor behind the layer."""
+    from jaxplatoon.ppo.train import PolicyParts, trained_policy
+
     if pretrained is not None:
         from jaxplatoon.pretrained import load_pretrained
 
         ctrl = load_pretrained(pretrained)
-        return ctrl.config, ctrl.policy
-    from jaxplatoon.ppo.checkpoint import load_run
-    from jaxplatoon.ppo.train import trained_policy
+        cfg, parts = ctrl.config, ctrl.parts
+    else:
+        from jaxplatoon.ppo.checkpoint import load_run
 
-    cfg, runner = load_run(run_dir, report=lambda s: print(s, file=sys.stderr))
-    return cfg, trained_policy(runner, cfg)
+        cfg, runner = load_run(run_dir, report=lambda s: print(s, file=sys.stderr))
+        parts = PolicyParts(runner.agent, runner.si_state)
+    if shield is not None:
+        if SHIELDS[shield] != cfg.controller:
+            raise ValueError(f"{shield} shields a {SHIELDS[shield]} actor, not {cfg.controller}")
+        cfg = cfg.shield()
+    return cfg, trained_policy(parts, cfg)
 
 
 def _evaluate_args(e) -> None:
     _add_trained_options(e, "evaluated")
     e.add_argument(
         "--controller", default="car_following", help="a built-in controller, when no "
-        "--run-dir or --pretrained is given",
+        "--run-dir or --pretrained is given; with one, a shield (ppo_shielded: the trained "
+        "actor behind the safety layer, with the run's SI)",
     )  # fmt: skip
     _add_barrier_options(e)
 
@@ -448,15 +470,16 @@ def _reproduce_args(r) -> None:
         _add_field(r, name, CONFIG_OPTIONS[name] + " (the trained controllers')")
     r.add_argument("--no-ablation", action="store_true", help="skip the coupling ablation stage")
     r.add_argument(
-        "--only", choices=("robust",), help="run one stage into an earlier reproduction in "
-        "--out: robust (the robust barrier's section)",
+        "--only", choices=("robust", "baselines"), help="run one stage into an earlier "
+        "reproduction in --out: robust (the robust barrier's section) or baselines "
+        "(against shielding and constrained RL)",
     )  # fmt: skip
 
 
 def _reproduce(args) -> int:
     import dataclasses
 
-    from jaxplatoon.paper import FULL, SMOKE, reproduce, reproduce_robust
+    from jaxplatoon.paper import FULL, SMOKE, reproduce, reproduce_only
 
     rc = SMOKE if args.smoke else FULL
     if args.seeds is not None:
@@ -471,7 +494,10 @@ def _reproduce(args) -> int:
     rc = dataclasses.replace(rc, train=rc.train.replace(**changes))
     if args.no_ablation:
         rc = dataclasses.replace(rc, ablation=())
-    (reproduce_robust if args.only == "robust" else reproduce)(args.out, rc, report=_say)
+    if args.only is not None:
+        reproduce_only(args.only, args.out, rc, report=_say)
+    else:
+        reproduce(args.out, rc, report=_say)
     return 0
 
 
@@ -506,14 +532,16 @@ def _falsify(args) -> int:
     from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.controllers import CONTROLLERS
 
-    given = [args.run_dir, args.pretrained, args.controller]
+    given = [args.run_dir, args.pretrained]
+    if args.controller not in SHIELDS:  # a shield is a run's actor: with one of the others
+        given.append(args.controller)
     if sum(x is not None for x in given) != 1:
         return _error("give one of --run-dir, --pretrained or --controller")
     for name in ("budget", "min_norm_budget", "steps"):
         value = getattr(args, name)
         if value is not None and value < 1:
             return _error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    if args.controller is None:
+    if args.controller is None or args.controller in SHIELDS:
         if args.layer is not None:
             return _error("--layer applies to a built-in --controller (a run has its own)")
         cfg, policy = _trained(args)
@@ -521,6 +549,8 @@ def _falsify(args) -> int:
         if platoon.barrier != cfg.platoon.barrier:
             title += f" with the {platoon.barrier} barrier"
         out = Path(args.out or args.run_dir or f"runs/falsify_pretrained_{args.pretrained}")
+        if args.out is None and cfg.controller in SHIELDS:  # beside the run's own result
+            out = out / cfg.controller
     else:
         if args.controller not in BUILTIN:
             return _error(f"unknown controller {args.controller!r}; built-in: {sorted(BUILTIN)}")

@@ -45,21 +45,38 @@ class Controller(NamedTuple):
     layer: bool = False  # its actions pass the CBF-QP safety layer
     estimator: str = "nominal"  # the HDV model in the layer's CBFs by default
     policy: Policy | None = None  # the fixed policy of an untrained controller
+    lagrangian: bool = False  # PPO with a cost and a learned multiplier (jaxplatoon.cost)
+    shields: str | None = None  # the trained controller whose actor it shields at test time
 
 
 # The paper's four controllers (Sec. "Simulation Results"): the car-following CAV, PPO
 # without a safety layer, with it and the nominal HDV model ("without SI"), and with it and
-# online learned SI; then a trivial reference.
+# online learned SI; then a trivial reference. Then the baselines beside the paper's:
+# PPO-Lagrangian (a cost on the layer's barriers, jaxplatoon.cost, and a learned
+# multiplier), and the shields: a PPO actor trained without the layer, the layer (with
+# the run's SI, where it identified) applied at evaluation only (Alshiekh et al. 2018).
 CONTROLLERS: dict[str, Controller] = {
     "car_following": Controller("car-following", False, policy=car_following),
     "ppo": Controller("PPO (no safety layer)", True),
     "safe_rl": Controller("safe RL without SI", True, layer=True),
     "safe_rl_si": Controller("safe RL with SI", True, layer=True, estimator="learned"),
     "zero": Controller("u = 0", False, policy=zero_accel),
+    "ppo_lagrangian": Controller("PPO-Lagrangian", True, lagrangian=True),
+    "ppo_shielded": Controller(
+        "PPO shielded at test time", False, layer=True, estimator="learned", shields="ppo"
+    ),
+    "ppo_lagrangian_shielded": Controller(
+        "PPO-Lagrangian shielded at test time",
+        False,
+        layer=True,
+        estimator="learned",
+        shields="ppo_lagrangian",
+    ),  # fmt: skip
 }
 PAPER_CONTROLLERS = ("car_following", "ppo", "safe_rl", "safe_rl_si")
 LEARNING_CONTROLLERS = tuple(n for n, c in CONTROLLERS.items() if c.trained)
-BUILTIN: dict[str, Policy] = {n: c.policy for n, c in CONTROLLERS.items() if not c.trained}
+SHIELDS = {n: c.shields for n, c in CONTROLLERS.items() if c.shields is not None}
+BUILTIN: dict[str, Policy] = {n: c.policy for n, c in CONTROLLERS.items() if c.policy}
 
 
 def make(name: str) -> Controller:

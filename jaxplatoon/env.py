@@ -17,6 +17,7 @@ from flax import struct
 from jaxplatoon import scenarios
 from jaxplatoon.car_following import driver_params
 from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.cost import step_cost
 from jaxplatoon.dynamics import assemble_accelerations, euler_step
 
 
@@ -232,7 +233,8 @@ def step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvPara
     """One step without auto-reset. ``info`` holds the reward terms, the accelerations and
     ``collided`` (any spacing <= 0; ``terminated`` too unless the reward config says
     ``terminate_on_collision=False``) with ``collided_by`` (n,), the vehicles whose own
-    gaps are closed (:mod:`jaxplatoon.collisions`)."""
+    gaps are closed (:mod:`jaxplatoon.collisions`), and the step's safety ``cost``
+    (:mod:`jaxplatoon.cost`)."""
     next_state, a = transition(state, action, head_acceleration(key, params), params)
     s = next_state.s
     terms = reward_terms(next_state, params)
@@ -245,7 +247,7 @@ def step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvPara
     collision = jnp.where(collided, -params.reward.collision_penalty, 0.0)
     reward = terms["stability"] + terms["efficiency"] + terms["safety"] + collision
     info = dict(terms, collision=collision, collided=collided, collided_by=collided_by)
-    info.update(accel=a, u=a[params.cav])
+    info.update(accel=a, u=a[params.cav], cost=step_cost(s, next_state.v, collided, params))
     return observation(next_state, params), next_state, reward, terminated, truncated, info
 
 

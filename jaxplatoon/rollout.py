@@ -12,6 +12,9 @@ from jaxplatoon import env as env_lib
 from jaxplatoon.barriers import barrier
 from jaxplatoon.collisions import first_collision, kinds
 from jaxplatoon.controllers import as_policy
+from jaxplatoon.cost import H_TOL, step_cost
+
+LAYER_ACTS = 1e-3  # m/s^2: a correction |u - mu| above it is the layer acting
 
 
 class Trajectory(NamedTuple):
@@ -26,9 +29,6 @@ class Trajectory(NamedTuple):
     extras: dict  # controller diagnostics, each (T,)
 
 
-H_TOL = 1e-4  # m, the tolerance below zero before h counts as negative
-
-
 def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
     """Per-rollout safety, efficiency and stability metrics of one (unbatched) trajectory.
 
@@ -41,11 +41,15 @@ def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
       min of ``s_j - tau v_j``;
     - ``steps_h_negative``: steps with ``h_c < -H_TOL`` (``H_TOL`` = 1e-4 m: float32
       round-off on a CBF held at its boundary, about 1e-6 m, is not a violation);
+    - ``cost``: the episode's safety cost (:mod:`jaxplatoon.cost`: steps with a barrier of
+      the layer violated, plus the collision penalty), up to and with its first collision;
     - ``mean_headway``: mean of ``s_c / v_c`` over steps with ``v_c > 0.1`` m/s;
     - ``string_stability``: head-to-tail ratio of velocity-deviation energy,
       ``sum_t (v_last - v*)^2`` over the largest ``sum_t (v_i - v*)^2`` among the vehicles
       ahead of the CAV (the head, or the preceding HDV when it carries the disturbance);
-    - ``infeasible`` and ``mean_abs_u_safe`` when the controller reports them, and
+    - ``infeasible`` and ``mean_abs_u_safe`` when the controller reports them (and with
+      the latter ``layer_acts``, the share of steps it moves the action by more than
+      ``LAYER_ACTS`` = 1e-3 m/s^2, above the interior-point solver's tolerance), and
       ``active`` (the share of steps each QP row binds, (rows,)) when it reports
       ``active`` rows (:func:`jaxplatoon.ppo.trained_policy` does).
     """
@@ -53,7 +57,12 @@ def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
     s, v = traj.s[1:], traj.v[1:]
     h_c = jax.vmap(barrier(params).h_cav, in_axes=(0, 0, None))(s, v, params)
     h_f = s[:, c + 1 :] - tau * v[:, c + 1 :]
-    _, by = first_collision(traj.s)
+    step, by = first_collision(traj.s)
+    until = (step < 0) | (jnp.arange(s.shape[0]) <= step)  # the steps up to the collision
+    costs = jax.vmap(step_cost, in_axes=(0, 0, 0, None))(
+        s, v, jnp.arange(s.shape[0]) == step, params
+    )
+    cost = jnp.sum(jnp.where(until, costs, 0.0))
     moving = v[:, c] > 0.1
     headway = jnp.where(moving, s[:, c] / jnp.where(moving, v[:, c], 1.0), 0.0)
     dev_tail = jnp.sum((traj.v[:, -1] - params.v_star) ** 2)
@@ -69,11 +78,13 @@ def metrics(traj: Trajectory, params: env_lib.EnvParams) -> dict:
         "mean_headway": jnp.sum(headway) / jnp.maximum(jnp.sum(moving), 1),
         "string_stability": dev_tail / jnp.maximum(dev_head, 1e-9),
         "return": jnp.sum(traj.reward),
+        "cost": cost,
     }
     if "infeasible" in traj.extras:
         out["infeasible"] = jnp.sum(traj.extras["infeasible"])
     if "u_safe" in traj.extras:
         out["mean_abs_u_safe"] = jnp.mean(jnp.abs(traj.extras["u_safe"]))
+        out["layer_acts"] = jnp.mean(jnp.abs(traj.extras["u_safe"]) > LAYER_ACTS)
     if "active" in traj.extras:  # (T, rows): the share of steps each QP row binds
         out["active"] = jnp.mean(traj.extras["active"].astype(jnp.float32), axis=0)
     return out

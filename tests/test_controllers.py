@@ -10,7 +10,13 @@ from jaxplatoon.ppo.config import TrainConfig
 def test_the_table_decides_training_layer_estimator_and_labels():
     table = controllers.CONTROLLERS
     assert controllers.LEARNING_CONTROLLERS == tuple(n for n, c in table.items() if c.trained)
-    assert set(controllers.BUILTIN) == {n for n, c in table.items() if not c.trained}
+    assert set(controllers.BUILTIN) == {
+        n for n, c in table.items() if not c.trained and c.shields is None
+    }
+    # a shield shields a trained actor and has a layer; it is not trained itself
+    for name, of in controllers.SHIELDS.items():
+        assert table[of].trained and table[name].layer and not table[name].trained
+        assert TrainConfig(controller=of).shield().controller == name
     for name in controllers.LEARNING_CONTROLLERS:
         cfg = TrainConfig(controller=name)
         assert cfg.has_layer == table[name].layer

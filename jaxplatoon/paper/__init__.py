@@ -6,6 +6,7 @@
   and the rule that decides whether it holds;
 - :mod:`.ablation`: the coupling ablation that chose the default coupling;
 - :mod:`.robust`: the safe controllers with the robust CAV barrier beside the paper's;
+- :mod:`.baselines`: against a test-time shield and PPO-Lagrangian, on the same seeds;
 - :mod:`.report`: ``REPORT.md`` from ``metrics.json``;
 - :mod:`.figures`: every figure of the paper.
 
@@ -13,7 +14,7 @@ The library below never imports this package.
 """
 
 from jaxplatoon.paper.claims import CLAIMS, Claim, table
-from jaxplatoon.paper.pipeline import FULL, SMOKE, ReproduceConfig, reproduce, reproduce_robust
+from jaxplatoon.paper.pipeline import FULL, SMOKE, ReproduceConfig, reproduce, reproduce_only
 from jaxplatoon.paper.report import write_report
 
 __all__ = [
@@ -23,7 +24,7 @@ __all__ = [
     "ReproduceConfig",
     "SMOKE",
     "reproduce",
-    "reproduce_robust",
+    "reproduce_only",
     "table",
     "write_report",
 ]

@@ -27,6 +27,7 @@ import numpy as np
 
 from jaxplatoon import analysis, env
 from jaxplatoon.analysis import fmt_ci
+from jaxplatoon.collisions import KINDS
 from jaxplatoon.config import REWARD_PRESETS
 from jaxplatoon.io import atomic_write_text, markdown_table
 from jaxplatoon.ppo.config import TrainConfig
@@ -200,6 +201,12 @@ def evaluate(runner, config: TrainConfig, budget: Budget = Budget()):
 
         return {
             "return": m["return"].mean(),
+            "cost": m["cost"].mean(),
+            "collision_rate": {
+                "any": m["collision"].mean(),
+                **{k: m[f"collision_{k}"].mean() for k in KINDS},
+            },
+            "layer_acts": m["layer_acts"].mean(),
             "correction": m["mean_abs_u_safe"].mean(),
             "active": m["active"].mean(axis=0),
             "min_h_cav": m["min_h_cav"].min(),
@@ -235,6 +242,9 @@ def _summaries(res: dict, rows, durations) -> dict:
         }
     return {
         "return": res["return"].tolist(),
+        "cost": res["cost"].tolist(),
+        "collision_rate": {k: v.tolist() for k, v in res["collision_rate"].items()},
+        "layer_acts": res["layer_acts"].tolist(),
         "correction": res["correction"].tolist(),
         "mu_eq": res["mu_eq"].tolist(),
         "min_h_cav": res["min_h_cav"].tolist(),

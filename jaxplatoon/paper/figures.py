@@ -222,13 +222,42 @@ def ablation_figure(doc: dict, path) -> None:
     for c, m in markers.items():
         ax.scatter([], [], marker=m, color="k", facecolors="white", label=c)
     ax.set_xscale("symlog", linthresh=0.1)
-    ax.set_xlabel("mean |u - mu| on the training scenario (m/s^2)")
+    xlabel = "mean |u - mu| on the training scenario (m/s^2)"
+    _finish_return_plot(
+        plt, fig, ax, path, xlabel, "Coupling ablation (filled: S2 safe in both cases)"
+    )
+
+
+def _finish_return_plot(plt, fig, ax, path, xlabel: str, title: str) -> None:
+    """Label a plot of the training-scenario return against ``xlabel``, legend outside,
+    and save it."""
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("return on the training scenario")
-    ax.set_title("Coupling ablation (filled: S2 safe in both cases)")
+    ax.set_title(title)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     save_figure(fig, path)
     plt.close(fig)
+
+
+def baselines_figure(doc: dict, path) -> None:
+    """ "Against shielding and constrained RL" (:mod:`jaxplatoon.paper.baselines`): return
+    against episode cost on the training scenario, mean and 95 % interval over seeds, per
+    learner (filled: it never collides in the cases)."""
+    from jaxplatoon.paper.baselines import case_collisions
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.4))
+    for i, (name, r) in enumerate(doc["rows"].items()):
+        (x, xh), (y, yh) = mean_ci(r["cost"]), mean_ci(r["return"])
+        color = f"C{i}"
+        ax.errorbar(x, y, xerr=np.nan_to_num(xh), yerr=np.nan_to_num(yh), color=color, alpha=0.5)
+        face = color if case_collisions(r) == 0 else "white"
+        ax.scatter([x], [y], s=70, edgecolors=color, facecolors=face, linewidths=1.5,
+                   label=LABELS.get(name, name), zorder=3)  # fmt: skip
+    xlabel = "episode cost on the training scenario (barrier violations + collisions)"
+    title = "Against shielding and constrained RL (filled: no case collision)"
+    _finish_return_plot(plt, fig, ax, path, xlabel, title)
 
 
 def robust_figure(doc: dict, path) -> None:

@@ -13,9 +13,11 @@ Stages, each timed:
 3. **report**: :func:`write_report` turns ``metrics.json`` into one row per claim of the
    paper; it refuses to write a partial table.
 
-Between them, the coupling ablation (:mod:`jaxplatoon.paper.ablation`) and "Robust to the
-car ahead" (:mod:`jaxplatoon.paper.robust`; :func:`reproduce_robust` runs it on its own
-into an earlier reproduction).
+Between them, the coupling ablation (:mod:`jaxplatoon.paper.ablation`) and the stages
+beside the paper's (:data:`EXTRA_STAGES`): "Robust to the car ahead"
+(:mod:`jaxplatoon.paper.robust`) and "Against shielding and constrained RL"
+(:mod:`jaxplatoon.paper.baselines`); :func:`reproduce_only` runs one of them into an
+earlier reproduction.
 
 The case studies and safety regions use each controller's seed-0 policy for the figures
 and every seed for the numbers (mean and 95 % interval over seeds).
@@ -37,7 +39,7 @@ from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
 from jaxplatoon.falsify import MIN_NORM_WINDOW_S
 from jaxplatoon.io import atomic_write_text, machine
-from jaxplatoon.paper import ablation, robust
+from jaxplatoon.paper import ablation, baselines, figures, robust
 from jaxplatoon.paper.claims import TRAINED
 from jaxplatoon.paper.report import STAT_KEYS, write_report
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
@@ -73,6 +75,8 @@ class ReproduceConfig:
     barriers: tuple = robust.VARIANTS  # "Robust to the car ahead"'s barriers (() skips it)
     robust_settings: robust.Settings = robust.Settings()
     robust_controllers: tuple = robust.CONTROLLERS
+    # "Against shielding and constrained RL"'s learners (() skips it)
+    baselines: tuple = baselines.LEARNERS
     # the worst case (jaxplatoon.falsify.min_norm): radii per round, rounds, episodes per ball
     falsify_radii: int = 8
     falsify_rounds: int = 2
@@ -103,6 +107,7 @@ SMOKE = ReproduceConfig(
     ablation=ablation.SMOKE_VARIANTS,
     barriers=robust.SMOKE_VARIANTS,
     robust_controllers=("safe_rl_si",),
+    baselines=baselines.SMOKE_LEARNERS,
     robust_settings=robust.Settings(
         radii=2, rounds=1, budget=2, guarantee_episodes=256, guarantee_batch=256
     ),
@@ -422,26 +427,63 @@ def _robust_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     return doc
 
 
-def reproduce_robust(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
-    """The "Robust to the car ahead" stage on its own: added to ``out/metrics.json`` (of an
-    earlier reproduction, which must exist) and its report rewritten; the paper barrier's
-    runs are reused from ``out/runs`` where complete, else trained."""
-    from jaxplatoon.paper import figures
+def _baselines_stage(out: Path, rc: ReproduceConfig, report) -> dict:
+    """ "Against shielding and constrained RL" (:func:`jaxplatoon.paper.baselines.run`);
+    safe RL's rows are the training stage's runs (reused)."""
+    report(f"[baselines] {', '.join(rc.baselines)}, {rc.seeds} seeds")
 
+    def train(cfg, name):
+        return _train_one(cfg, rc.seeds, out / "runs" / name, report)
+
+    s = robust.Settings(radii=rc.falsify_radii, rounds=rc.falsify_rounds, budget=rc.falsify_budget)
+    doc = baselines.run(rc.train, rc.seeds, train, _budget(rc), s, report, rc.baselines)
+    doc["machine"] = "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine())
+    return doc
+
+
+# The stages beside the paper's (skipped where their ReproduceConfig field is empty): per
+# name, the field, the stage and its figure. `reproduce --only NAME` runs one of them into
+# an earlier reproduction.
+EXTRA_STAGES = {
+    "robust": ("barriers", _robust_stage, figures.robust_figure),
+    "baselines": ("baselines", _baselines_stage, figures.baselines_figure),
+}
+
+
+def _extra_stages(out: Path, rc: ReproduceConfig, report, names=tuple(EXTRA_STAGES)) -> tuple:
+    """Run the extra stages ``names`` that ``rc`` asks for: ``(documents, seconds, figure
+    file names)``, the figures drawn into ``out/figures``."""
+    docs, seconds, drawn = {}, {}, []
+    for name in names:
+        field, stage, figure = EXTRA_STAGES[name]
+        if not getattr(rc, field):
+            continue
+        t = time.perf_counter()
+        docs[name] = stage(out, rc, report)
+        figure(docs[name], out / "figures" / f"{name}.png")
+        seconds[name], drawn = time.perf_counter() - t, [*drawn, f"{name}.png"]
+    return docs, seconds, drawn
+
+
+def reproduce_only(stage: str, out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
+    """One of :data:`EXTRA_STAGES` on its own: added to ``out/metrics.json`` (of an earlier
+    reproduction, which must exist) and its report rewritten; the runs it shares with the
+    reproduction are reused from ``out/runs`` where complete, else trained."""
     out = Path(out)
     path = out / "metrics.json"
     if not path.is_file():
         raise ValueError(f"{path}: no reproduction to add to; run `make reproduce` first")
     metrics = json.loads(path.read_text())
-    t = time.perf_counter()
-    metrics["robust"] = _robust_stage(out, rc, report)
-    figures.robust_figure(metrics["robust"], out / "figures" / "robust.png")
-    if "figures/robust.png" not in metrics["figures"]:
-        metrics["figures"].append("figures/robust.png")
-    metrics["stages"]["robust"] = time.perf_counter() - t
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    docs, seconds, drawn = _extra_stages(out, rc, report, (stage,))
+    metrics.update(docs)
+    metrics["stages"].update(seconds)
+    metrics["figures"] += [
+        f"figures/{n}" for n in drawn if f"figures/{n}" not in metrics["figures"]
+    ]
     atomic_write_text(path, json.dumps(metrics, indent=1))
     write_report(metrics, out)
-    report(f"wrote {out / 'REPORT.md'} (the robust stage: {metrics['stages']['robust']:.0f} s)")
+    report(f"wrote {out / 'REPORT.md'} (the {stage} stage: {seconds.get(stage, 0):.0f} s)")
     return metrics
 
 
@@ -499,8 +541,6 @@ def _metrics(trained: dict, results: dict, rc: ReproduceConfig, figures: list) -
 
 def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
     """Run every stage into ``out``; returns the metrics written to ``metrics.json``."""
-    from jaxplatoon.paper import figures
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stages, t = {}, time.perf_counter()
@@ -511,11 +551,9 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
         t = time.perf_counter()
         ablation_doc = _ablation_stage(out, rc, report)
         stages["ablation"] = time.perf_counter() - t
-    robust_doc = None
-    if rc.barriers:
-        t = time.perf_counter()
-        robust_doc = _robust_stage(out, rc, report)
-        stages["robust"] = time.perf_counter() - t
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    extra, seconds, extra_figures = _extra_stages(out, rc, report)
+    stages.update(seconds)
     t = time.perf_counter()
     results = _analyses_stage(trained, rc, report)
     stages["analyses"] = time.perf_counter() - t
@@ -529,14 +567,10 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
     if ablation_doc is not None:
         figures.ablation_figure(ablation_doc, fig_dir / "ablation.png")
         names.append("ablation.png")
-    if robust_doc is not None:
-        figures.robust_figure(robust_doc, fig_dir / "robust.png")
-        names.append("robust.png")
-    metrics = _metrics(trained, results, rc, names)
+    metrics = _metrics(trained, results, rc, [*names, *extra_figures])
     if ablation_doc is not None:
         metrics["ablation"] = ablation_doc
-    if robust_doc is not None:
-        metrics["robust"] = robust_doc
+    metrics.update(extra)
     stages["figures"] = time.perf_counter() - t
     metrics["stages"] = stages
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from jaxplatoon.analysis import fmt_ci
 from jaxplatoon.io import atomic_write_text, markdown_table
-from jaxplatoon.paper import ablation, robust
+from jaxplatoon.paper import ablation, baselines, robust
 from jaxplatoon.paper.claims import table
 
 # the episode statistics of the report's last table (jaxplatoon.rollout.metrics keys)
@@ -266,6 +266,7 @@ def write_report(metrics: dict, out) -> str:
         *ablation_section(metrics),
         *worst_case_section(metrics),
         *robust_section(metrics),
+        *baselines.section(metrics.get("baselines")),
         "## Figures",
         "",
         *[f"- `{name}`" for name in metrics.get("figures", [])],

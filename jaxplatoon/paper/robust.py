@@ -152,15 +152,18 @@ def _summary(res: dict, cfg: TrainConfig, durations) -> dict:
     return out
 
 
-def evaluate_one(runner, cfg: TrainConfig, budget: ablation.Budget, s: Settings) -> dict:
-    """Every figure of one (controller, barrier), per seed."""
+def evaluate_one(
+    runner, cfg: TrainConfig, budget: ablation.Budget, s: Settings, guarantee: bool = True
+) -> dict:
+    """Every figure of one (controller, barrier), per seed (the guarantee where asked)."""
     summ = _summary(ablation.evaluate(runner, cfg, budget), cfg, budget.durations)
     found, prob = min_norm_by_seed(runner, cfg, budget.steps, s)
     summ["min_norm"] = norms(found, prob.lay.vehicles)
     c = cfg.platoon.cav
     found, _ = min_norm_by_seed(runner, cfg, budget.steps, s, 19, targets=(c,), vehicles=(c - 1,))
     summ["min_norm_cav_at_fault"] = norms(found, (c - 1,), ("linf",))[falsify.vehicle_name(c - 1)]
-    summ["guarantee"] = _guarantee(runner, cfg, s)
+    if guarantee:
+        summ["guarantee"] = _guarantee(runner, cfg, s)
     return summ
 
 
@@ -241,6 +244,17 @@ def _share(region: dict, key: str) -> str:
     return f"{100 * np.mean(region[key]) / region['cells']:.1f}"
 
 
+def per_vehicle(r: dict, seeds_found: bool = False) -> str:
+    """The mean minimum-norm L-inf collision per disturbed vehicle of a row (m/s^2; and
+    in brackets the seeds where one was found), or ``none``."""
+    out = []
+    for v, by in r["min_norm"].items():
+        hit = [x for x in by["linf"] if x is not None]
+        found = f" ({len(hit)})" if seeds_found else ""
+        out.append(f"{v} {np.mean(hit):.2f}{found}" if hit else f"{v} none")
+    return ", ".join(out)
+
+
 def _row(name: str, r: dict, rows: dict) -> list:
     """One row of :func:`table`."""
     n = len(r["return"])
@@ -251,10 +265,6 @@ def _row(name: str, r: dict, rows: dict) -> list:
         f"{_share(r['regions'][k], 'cav_not_at_fault_cells')}"
         for k in analysis.REGIONS
     ]
-    per_vehicle = []
-    for v, by in r["min_norm"].items():
-        hit = [x for x in by["linf"] if x is not None]
-        per_vehicle.append(f"{v} {np.mean(hit):.2f}" if hit else f"{v} none")
     at_fault = [x for x in r["min_norm_cav_at_fault"]["linf"] if x is not None]
     g, active = r["guarantee"], r["active"]
     return [
@@ -266,7 +276,7 @@ def _row(name: str, r: dict, rows: dict) -> list:
         f"{100 * np.mean(active['cav']):.1f} / {100 * np.mean(active['feasibility']):.1f}",
         _cases(r, n),
         *regions,
-        ", ".join(per_vehicle),
+        per_vehicle(r),
         f"{np.mean(at_fault):.2f} ({len(at_fault)}/{n})" if at_fault else f"none (0/{n})",
         f"{g['collided_cav_at_fault']} / {g['infeasible']} ({g['episodes']:,}; "
         f"{g['started_outside']:,} start outside the safe set)",

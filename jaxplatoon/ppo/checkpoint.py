@@ -24,11 +24,22 @@ from jaxplatoon.ppo.config import TrainConfig
 MAX_TO_KEEP = 5
 
 
-def _key_data(runner):
-    return runner._replace(key=jax.random.key_data(runner.key))
+# Runner fields a checkpoint leaves out while they are empty, so that the checkpoints of
+# runs whose runners have nothing there are those of the code before the field existed
+# (``lagrange``: only ppo_lagrangian has a multiplier).
+OMITTED_WHEN_EMPTY = ("lagrange",)
 
 
-def _key_wrap(runner):
+def _key_data(runner) -> dict:
+    """What is saved: the runner's fields (the key as raw data), the empty ones of
+    :data:`OMITTED_WHEN_EMPTY` left out."""
+    saved = runner._replace(key=jax.random.key_data(runner.key))._asdict()
+    return {k: v for k, v in saved.items() if not (k in OMITTED_WHEN_EMPTY and v == {})}
+
+
+def _key_wrap(saved: dict, like):
+    """The runner (``like``'s type) from what :func:`_key_data` saved."""
+    runner = type(like)(**{k: saved.get(k, {}) for k in like._fields})
     return runner._replace(key=jax.random.wrap_key_data(runner.key))
 
 
@@ -70,7 +81,8 @@ class Checkpoints:
         abstract = jax.tree.map(
             lambda x: target(x) if hasattr(x, "shape") else x, jax.eval_shape(_key_data, like)
         )
-        return _key_wrap(self._mgr.restore(step, args=self._ocp.args.StandardRestore(abstract)))
+        saved = self._mgr.restore(step, args=self._ocp.args.StandardRestore(abstract))
+        return _key_wrap(saved, like)
 
     def restore_newest(self, like, report=print):
         """``(step, runner)`` from the newest checkpoint that restores, or ``(0, None)``.

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from jaxplatoon import controllers
 from jaxplatoon.config import PlatoonConfig, require
-from jaxplatoon.controllers import LEARNING_CONTROLLERS
+from jaxplatoon.controllers import LEARNING_CONTROLLERS, SHIELDS
 from jaxplatoon.safety import FILTER_METHODS
 from jaxplatoon.si import ESTIMATORS
 from jaxplatoon.si.learned import LearnedSIConfig
@@ -34,6 +35,14 @@ COUPLINGS = {
     "mean_penalty_actor": (False, "correction_loss_actor"),
     "reward_penalty": (False, "correction_reward"),
 }
+
+
+# How ppo_lagrangian's multiplier learns (jaxplatoon.ppo.lagrangian.MULTIPLIER_RULES)
+MULTIPLIERS = ("gradient", "pid")
+
+
+def _finite(x) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x)
 
 
 @dataclass(frozen=True)
@@ -82,14 +91,26 @@ class TrainConfig:
     nominal_alphas: tuple[float, float, float] = (1.0, 1.0, 1.0)
     platoon: PlatoonConfig = field(default_factory=PlatoonConfig)
     updates_per_chunk: int = 5  # updates between progress reports and checkpoints
+    # ppo_lagrangian (jaxplatoon.ppo.lagrangian): the limit d on the episode cost (steps
+    # with a barrier of the layer violated, plus the collision penalty: jaxplatoon.cost; 10
+    # in 400 steps is OmniSafe's default rate, 25 in 1000), how the multiplier learns
+    # ("gradient": projected ascent at multiplier_lr; "pid": Stooke et al. 2020's PID
+    # Lagrangian with pid_gains (K_p, K_i, K_d)) and where it starts
+    cost_limit: float = field(default=10.0, metadata={"optional": True})
+    multiplier: str = field(default="gradient", metadata={"optional": True})
+    multiplier_lr: float = field(default=0.035, metadata={"optional": True})
+    multiplier_init: float = field(default=0.001, metadata={"optional": True})
+    pid_gains: tuple[float, float, float] = field(
+        default=(0.1, 0.01, 0.01), metadata={"optional": True}
+    )
 
     def __post_init__(self):
         def need(ok, name, allowed):
             require(ok, self, name, allowed)
 
-        need(
-            self.controller in LEARNING_CONTROLLERS, "controller", f"one of {LEARNING_CONTROLLERS}"
-        )
+        # a shield is a trained controller's config, evaluated behind the layer
+        known = (*LEARNING_CONTROLLERS, *SHIELDS)
+        need(self.controller in known, "controller", f"one of {known}")
         for name in (
             "num_envs",
             "num_steps",
@@ -145,6 +166,17 @@ class TrainConfig:
             "nominal_alphas",
             "three coefficients >= 0",
         )
+        need(_finite(self.cost_limit) and self.cost_limit >= 0, "cost_limit", "finite, >= 0")
+        need(self.multiplier in MULTIPLIERS, "multiplier", f"one of {MULTIPLIERS}")
+        need(_finite(self.multiplier_lr) and self.multiplier_lr > 0, "multiplier_lr",
+             "finite, > 0")  # fmt: skip
+        need(_finite(self.multiplier_init) and self.multiplier_init >= 0, "multiplier_init",
+             "finite, >= 0")  # fmt: skip
+        need(
+            len(self.pid_gains) == 3 and all(_finite(g) and g >= 0 for g in self.pid_gains),
+            "pid_gains",
+            "three finite gains >= 0 (K_p, K_i, K_d)",
+        )
 
     @property
     def num_updates(self) -> int:
@@ -168,9 +200,25 @@ class TrainConfig:
         return self.init_k_cav or (self.init_k_cbf if own is None else own)
 
     @property
+    def is_lagrangian(self) -> bool:
+        """Whether PPO learns a multiplier on the safety cost (``ppo_lagrangian``)."""
+        return controllers.make(self.controller).lagrangian
+
+    @property
     def has_layer(self) -> bool:
         """Whether the controller's actions pass the safety layer."""
         return controllers.make(self.controller).layer
+
+    def shield(self) -> TrainConfig:
+        """The config that evaluates this run's actor behind the safety layer at test time
+        (its :data:`~jaxplatoon.controllers.SHIELDS` row: ``ppo_shielded`` of a ``ppo``
+        run), with the run's own HDV model: its identification state where it trained one
+        beside PPO (``estimator="learned"``, as safe_rl_si's), else the nominal model."""
+        names = [n for n, of in SHIELDS.items() if of == self.controller]
+        if not names:
+            shielded = sorted(set(SHIELDS.values()))
+            raise ValueError(f"a shield reads a run of {shielded}, not of {self.controller}")
+        return self.replace(controller=names[0], estimator=self.estimator_kind)
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)

@@ -26,6 +26,13 @@ def gae(traj, gamma: float, gae_lambda: float):
     return adv, adv + traj.value
 
 
+def value_loss(value, old_value, targets, eps):
+    """The clipped value loss: ``0.5 E[max((V - y)^2, (V_clip - y)^2)]``, ``V_clip`` the
+    stored value moved by at most ``eps``."""
+    v_clip = old_value + jnp.clip(value - old_value, -eps, eps)
+    return 0.5 * jnp.maximum((value - targets) ** 2, (v_clip - targets) ** 2).mean()
+
+
 def ppo_loss(mu_s, sigma, value, mb, adv, targets, config):
     """The clipped PPO objective for a minibatch: ``(total, diagnostics)``.
 
@@ -46,8 +53,7 @@ def ppo_loss(mu_s, sigma, value, mb, adv, targets, config):
     adv_n = (adv - adv.mean()) / (adv.std() + 1e-8)
     eps = config.clip_eps
     pg = -jnp.minimum(ratio * adv_n, jnp.clip(ratio, 1 - eps, 1 + eps) * adv_n).mean()
-    v_clip = mb.value + jnp.clip(value - mb.value, -eps, eps)
-    v_loss = 0.5 * jnp.maximum((value - targets) ** 2, (v_clip - targets) ** 2).mean()
+    v_loss = value_loss(value, mb.value, targets, eps)
     entropy = dist.entropy().mean()
     total = pg + config.vf_coef * v_loss - config.ent_coef * entropy
     return total, {

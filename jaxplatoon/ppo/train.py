@@ -30,6 +30,8 @@ import optax
 
 from jaxplatoon import env, safety, si
 from jaxplatoon.collisions import kinds
+from jaxplatoon.controllers import LEARNING_CONTROLLERS, SHIELDS
+from jaxplatoon.ppo import lagrangian
 from jaxplatoon.ppo.config import COUPLINGS, TrainConfig
 from jaxplatoon.ppo.losses import gae, ppo_loss
 from jaxplatoon.ppo.networks import Actor, Critic
@@ -58,6 +60,12 @@ class Transition(NamedTuple):
     active: jax.Array  # (n_f + 4,) bool: rows binding in the executed pass (row_names order)
     collided: jax.Array  # a collision began on this step (terminated or not)
     collided_by: jax.Array  # (n,) bool: whose own gaps closed in it (jaxplatoon.collisions)
+    cost: jax.Array  # the step's safety cost (jaxplatoon.cost)
+    # ppo_lagrangian's (jaxplatoon.ppo.lagrangian), else None: the cost critic's values and
+    # the finished episode's cost on done steps (else 0)
+    cost_value: jax.Array | None = None
+    cost_next_value: jax.Array | None = None
+    episode_cost: jax.Array | None = None
 
 
 class RunnerState(NamedTuple):
@@ -75,6 +83,8 @@ class RunnerState(NamedTuple):
     # a sweep member's own Hyper values (arrays), the rest are the config's; {} in a
     # single run (the learning rate is the optimiser's, in opt_state.hyperparams)
     hyper: dict = {}
+    # ppo_lagrangian's multiplier state (jaxplatoon.ppo.lagrangian.init_state), else {}
+    lagrange: dict = {}
 
 
 class Hyper(NamedTuple):
@@ -335,6 +345,8 @@ def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
             pc.n - 1 - pc.cav, pc.dt, h.init_k_cbf, h.init_k_feas, h.init_k_cav
         ),
     }
+    if config.is_lagrangian:  # its own key: the other parameters are every controller's
+        agent["cost_critic"] = Critic().init(jax.random.fold_in(k_critic, 1), dummy)
     obs, env_state = jax.vmap(env.reset, in_axes=(0, _platoon_axis(c)))(
         jax.random.split(k_reset, B), env_params
     )
@@ -349,6 +361,7 @@ def init_runner(c: Components, key, h: Hyper | None = None) -> RunnerState:
         ep_return=jnp.zeros((B,)),
         update=jnp.int32(0),
         hyper=member_values(h),
+        lagrange=lagrangian.init_state(config, B) if config.is_lagrangian else {},
     )
 
 
@@ -417,6 +430,13 @@ def env_step(
     si_state = _placed_models(c, si_state)
     ep_return = runner.ep_return + reward
     done = term | trunc
+    cost, lagrange, costs = info["cost"], runner.lagrange, {}
+    if config.is_lagrangian:
+        lagrange, ep_cost = lagrangian.running_cost(lagrange, cost, done)
+        values = lagrangian.cost_values(agent, runner.obs, info["final_obs"])
+        costs = dict(
+            zip(("cost_value", "cost_next_value"), values, strict=True), episode_cost=ep_cost
+        )
     # reward_penalty: the layer's correction of the executed sample costs learning reward
     learn_reward = reward - _weighted(h.correction_reward, u_safe**2)
     tr = Transition(
@@ -440,10 +460,13 @@ def env_step(
         active=active,
         collided=info["collided"] & ~was_collided,
         collided_by=info["collided_by"] & ~was_collided[:, None],
+        cost=cost,
+        **costs,
     )
     runner = runner._replace(
-        env_state=nxt, obs=obs, si_state=si_state, ep_return=jnp.where(done, 0.0, ep_return)
-    )
+        env_state=nxt, obs=obs, si_state=si_state, ep_return=jnp.where(done, 0.0, ep_return),
+        lagrange=lagrange,
+    )  # fmt: skip
     return runner, tr
 
 
@@ -464,7 +487,12 @@ def loss_fn(c: Components, h: Hyper, agent, mb: Transition, adv, targets, env_pa
         mb.obs, mb.s, mb.v, mb.f_hat, env_params_mb
     )
     value = Critic().apply(agent["critic"], mb.obs)
+    if c.config.is_lagrangian:  # the cost critic's targets beside the reward critic's
+        targets, cost_targets = targets
     total, aux = ppo_loss(mu_s, jnp.exp(agent["log_std"]), value, mb, adv, targets, h)
+    if c.config.is_lagrangian:
+        aux["cost_value_loss"] = lagrangian.cost_value_loss(agent, mb, cost_targets, h.clip_eps)
+        total = total + h.vf_coef * aux["cost_value_loss"]
     # mean_penalty: the layer's correction of the mean, differentiated through the QP
     penalty = jnp.mean((mu_s - mu) ** 2)
     aux["correction_penalty"] = penalty
@@ -576,6 +604,7 @@ def update_metrics(c: Components, runner: RunnerState, traj: Transition, aux, ag
         "mean_return": jnp.sum(traj.episode_return) / jnp.maximum(n_done, 1),
         "mean_step_reward": jnp.mean(traj.raw_reward),
         "collisions": jnp.sum(traj.collided),
+        "cost": jnp.mean(traj.cost),
         **{
             f"collisions_{k}": jnp.sum(x)
             for k, x in kinds(traj.collided_by, c.config.platoon.cav).items()
@@ -600,13 +629,36 @@ def update(c: Components, runner: RunnerState):
         lambda r, k: env_step(c, r, k, env_params), runner, jax.random.split(k_roll, T)
     )  # traj fields: (T, B, ...)
     adv, targets = gae(traj, c.config.gamma, c.config.gae_lambda)
+    extra = {}
+    if c.config.is_lagrangian:  # the multiplier learns first, then weighs the cost's advantage
+        lagrange, adv, targets, extra = _lagrangian_advantage(
+            c, runner.lagrange, traj, adv, targets
+        )
+        runner = runner._replace(lagrange=lagrange)
     data = jax.tree.map(lambda x: x.reshape((T * B, *x.shape[2:])), (traj, adv, targets))
     agent, opt_state, aux = sgd_epochs(
         c, h, runner.agent, runner.opt_state, data, runner.env_params, k_perm
     )
-    metrics = update_metrics(c, runner, traj, aux, agent)
+    metrics = {**update_metrics(c, runner, traj, aux, agent), **extra}
     runner = runner._replace(agent=agent, opt_state=opt_state, key=key, update=runner.update + 1)
     return runner, metrics
+
+
+def _lagrangian_advantage(c: Components, lagrange: dict, traj: Transition, adv, targets):
+    """ppo_lagrangian's step between GAE and the epochs: the multiplier learns from the
+    rollout's finished episodes, then the actor's advantage is the Lagrangian's and the
+    targets are the reward critic's and the cost critic's (GAE on the scaled cost)."""
+    config = c.config
+    done = traj.terminated | traj.truncated
+    lagrange, j_c = lagrangian.learn_multiplier(lagrange, traj.episode_cost, done, config)
+    cost_traj = traj._replace(
+        reward=traj.cost * config.reward_scale, value=traj.cost_value,
+        next_value=traj.cost_next_value,
+    )  # fmt: skip
+    adv_c, cost_targets = gae(cost_traj, config.gamma, config.gae_lambda)
+    lam = lagrange["multiplier"]
+    adv = lagrangian.combined_advantage(adv, adv_c, lam)
+    return lagrange, adv, (targets, cost_targets), {"multiplier": lam, "episode_cost": j_c}
 
 
 def make_trainer(config: TrainConfig, si_sharding=None):
@@ -618,6 +670,12 @@ def make_trainer(config: TrainConfig, si_sharding=None):
     ``si_sharding`` splits the SI models over devices (:class:`Components`; the runner
     must then be placed on the same devices).
     """
+    if config.controller not in LEARNING_CONTROLLERS:
+        raise ValueError(
+            f"{config.controller} is not trained: it shields the actor of a "
+            f"{SHIELDS[config.controller]} run (evaluate --controller {config.controller} "
+            "--run-dir RUN)"
+        )
     c = components(config, si_sharding)
     return partial(init_runner, c), partial(update, c)
 

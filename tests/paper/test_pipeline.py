@@ -82,7 +82,7 @@ def smoke(tmp_path_factory):
     its first chunk of updates (as an interruption would) and run again: ``(folder,
     ReproduceConfig, metrics, log)``."""
     out, log = tmp_path_factory.mktemp("smoke"), []
-    rc = dataclasses.replace(reproduce.SMOKE, barriers=())
+    rc = dataclasses.replace(reproduce.SMOKE, barriers=(), baselines=())
     si_cfg = rc.train.replace(controller="safe_rl_si")
     si_dir = out / "runs" / "safe_rl_si"
     assert reproduce._train_one(si_cfg, rc.seeds, si_dir, log.append, stop_after_updates=3) is None
@@ -122,6 +122,7 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(smoke)
     for stage in ("train", "ablation", "analyses", "figures"):
         assert f"{stage} " in report
     assert "robust" not in metrics and "## Robust to the car ahead" not in report
+    assert "baselines" not in metrics and "## Against shielding" not in report
     # the coupling ablation: a row per variant, with PPO of the same reward as baseline
     abl = metrics["ablation"]
     assert "## Coupling ablation" in report and abl["chosen"] in abl["variants"]
@@ -203,4 +204,46 @@ def test_robust_stage_trains_both_barriers_on_the_same_seeds_and_reports_them(sm
     reproduce._robust_stage(tmp_path, dataclasses.replace(rc, barriers=rc.barriers[:1]), log.append)
     assert any("reusing the complete run" in line for line in log), log
     with pytest.raises(ValueError, match="no reproduction to add to"):
-        reproduce.reproduce_robust(tmp_path / "empty", rc, log.append)
+        reproduce.reproduce_only("robust", tmp_path / "empty", rc, log.append)
+
+
+@IN_SMOKE_GROUP
+@SMOKE_LIMIT
+def test_baselines_stage_scores_the_shield_and_lagrangian_ppo_beside_the_paper(smoke):
+    """ "Against shielding and constrained RL" at the smoke budget, added to the smoke
+    reproduction: PPO trained with SI beside it has the reproduction's PPO actor bit for
+    bit, its shield reads that run (no training of its own), PPO-Lagrangian logs its cost
+    and multiplier, every row has every figure per seed, and the section, its reading and
+    the figure are written into the reproduction."""
+    from jaxplatoon.paper import baselines
+
+    out, rc, log = smoke[0], reproduce.SMOKE, []
+    metrics = reproduce.reproduce_only("baselines", out, rc, log.append)
+    doc = metrics["baselines"]
+    assert list(doc["rows"]) == list(baselines.SMOKE_LEARNERS)
+    assert sum("baselines: ppo," in line for line in log) == 1  # the shield trains nothing
+    assert doc["rows"]["ppo_shielded"]["run"] == doc["rows"]["ppo"]["run"] == "baselines/ppo"
+    si_cfg, _ = baselines.config_of(rc.train, "ppo")
+    ppo_si, _ = reproduce._train_one(
+        si_cfg, rc.seeds, out / "runs" / "baselines" / "ppo", log.append
+    )
+    ppo, _ = reproduce._train_one(rc.train.replace(controller="ppo"), rc.seeds,
+                                  out / "runs" / "ppo", log.append)  # fmt: skip
+    for a, b in zip(_leaves(ppo.agent), _leaves(ppo_si.agent), strict=True):
+        np.testing.assert_array_equal(a, b)  # SI beside PPO leaves its actor as it was
+    assert ppo_si.si_state is not None and ppo.si_state is None
+    rows = [json.loads(line) for line in
+            (out / "runs" / "baselines" / "ppo_lagrangian" / "metrics.jsonl").open()]  # fmt: skip
+    assert {"cost", "episode_cost", "multiplier", "cost_value_loss"} <= set(rows[-1])
+    assert all(np.min(r["multiplier"]) >= 0 for r in rows)
+    for name, row in doc["rows"].items():
+        assert len(row["return"]) == len(row["cost"]) == rc.seeds, name
+        assert set(row["min_norm"]) == {"head", "HDV 1", "HDV 3", "HDV 4"}
+        assert all(c >= 0 for c in row["cost"]) and "s1_region_gain_percent" in row
+    assert max(doc["rows"]["ppo"]["layer_acts"]) == 0.0  # no layer, nothing to act
+    assert doc["rows"]["ppo"]["s1_region_gain_percent"] == [0.0] * rc.seeds
+    assert doc["reading"]["safest_vs_falsifier"] in doc["rows"]
+    text = (out / "REPORT.md").read_text()
+    assert "## Against shielding and constrained RL" in text and "Safest against" in text
+    assert "figures/baselines.png" in metrics["figures"] and "baselines" in metrics["stages"]
+    assert (out / "figures" / "baselines.png").read_bytes()[:4] == b"\x89PNG"
