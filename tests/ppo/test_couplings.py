@@ -18,6 +18,7 @@ from jaxplatoon.config import (
 )
 from jaxplatoon.ppo import TrainConfig
 from jaxplatoon.ppo import train as ppo_train
+from jaxplatoon.ppo.diagnostics import diagnostics
 from jaxplatoon.ppo.sweep import Sweep, make_sweep_trainer, member_hyper
 
 # big exploration noise and the exact layer: the QP moves many samples
@@ -235,7 +236,7 @@ def test_active_rows_on_hand_built_states():
 
 
 def test_diagnostics_of_a_hand_built_rollout():
-    """:func:`jaxplatoon.ppo.train.diagnostics` on a (T=2, B=2) rollout with known values."""
+    """:func:`jaxplatoon.ppo.diagnostics.diagnostics` on a (T=2, B=2) rollout with known values."""
     c = ppo_train.components(TINY)
     agent = jax.jit(lambda k: ppo_train.init_runner(c, k))(jax.random.key(0)).agent
     nrow = 6
@@ -250,7 +251,7 @@ def test_diagnostics_of_a_hand_built_rollout():
         active=jnp.asarray(active),
         s=jnp.asarray(s),
     )
-    d = ppo_train.diagnostics(c, type("T", (), tr), agent)
+    d = diagnostics(c, type("T", (), tr), agent)
     np.testing.assert_allclose(float(d["correction_mean"]), 1.5)
     np.testing.assert_allclose(float(d["mean_abs_u_safe"]), 0.5)
     np.testing.assert_allclose(float(d["active_cav"]), 0.25)
