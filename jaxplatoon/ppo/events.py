@@ -4,7 +4,8 @@
 The writer is tensorboardX, an optional extra (``pip install 'jaxplatoon[tensorboard]'``,
 which ``make`` installs); without it nothing is written. Every metric of a row becomes a
 scalar at step ``env_steps`` under a group (:data:`GROUPS`: ``episode/``, ``cbf/`` for the
-CBF gains, ``layer/`` for the safety layer's diagnostics, ``platoon/``, ``ppo/``), and the
+CBF gains, ``layer/`` for the safety layer's diagnostics, ``platoon/``, ``cost/`` for the
+safety cost and ppo_lagrangian's multiplier, ``ppo/``), and the
 config becomes the run's hyperparameters (TensorBoard's HPARAMS tab), with the final
 return, collisions and correction as its metrics. A run writes its events into its own
 directory; a sweep one folder per member, ``members/<label>/`` (the members overlay in
@@ -32,6 +33,7 @@ GROUPS = (
     ("cbf", ("k_",)),
     ("layer", ("active_", "correction_mean", "mean_abs_u_safe", "infeasible", "mu_eq")),
     ("platoon", ("mean_spacing_",)),
+    ("cost", ("cost", "episode_cost", "multiplier")),  # the safety cost, ppo_lagrangian's
 )
 SKIPPED = ("update", "env_steps")  # the step, not a curve
 # the hyperparameters' metrics (TensorBoard reads their values from the scalars)

@@ -23,12 +23,25 @@ The runner keeps the multiplier's state in ``RunnerState.lagrange`` (:func:`init
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.losses import value_loss
 from jaxplatoon.ppo.networks import Critic
+
+
+class Settings(NamedTuple):
+    """How the multiplier learns: :data:`MULTIPLIER_RULES`' name and its numbers (a
+    :class:`~jaxplatoon.ppo.TrainConfig` has the same fields; the trainer builds this one
+    from the runner's ``Hyper``, so a sweep varies ``cost_limit`` and ``multiplier_lr``)."""
+
+    multiplier: str
+    cost_limit: object
+    multiplier_lr: object
+    pid_gains: tuple
 
 
 def init_state(config: TrainConfig, num_envs: int) -> dict:
@@ -43,13 +56,13 @@ def init_state(config: TrainConfig, num_envs: int) -> dict:
     }
 
 
-def gradient_rule(state: dict, episode_cost, config: TrainConfig) -> dict:
+def gradient_rule(state: dict, episode_cost, config: Settings) -> dict:
     """Projected gradient ascent on the multiplier: ``max(0, lambda + lr (J_c - d))``."""
     lam = state["multiplier"] + config.multiplier_lr * (episode_cost - config.cost_limit)
     return {**state, "multiplier": jnp.maximum(lam, 0.0)}
 
 
-def pid_rule(state: dict, episode_cost, config: TrainConfig) -> dict:
+def pid_rule(state: dict, episode_cost, config: Settings) -> dict:
     """The PID Lagrangian (Stooke et al. 2020, their Algorithm 2 without the smoothing)."""
     kp, ki, kd = config.pid_gains
     delta = episode_cost - config.cost_limit
@@ -62,7 +75,7 @@ def pid_rule(state: dict, episode_cost, config: TrainConfig) -> dict:
 MULTIPLIER_RULES = {"gradient": gradient_rule, "pid": pid_rule}
 
 
-def learn_multiplier(state: dict, episode_costs, done, config: TrainConfig):
+def learn_multiplier(state: dict, episode_costs, done, config: Settings):
     """The multiplier after a rollout whose ``done`` steps end episodes of cost
     ``episode_costs`` (same shapes): ``(state, J_c)``, unchanged where none ended."""
     n = jnp.sum(done)

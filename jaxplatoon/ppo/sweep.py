@@ -65,6 +65,8 @@ SWEEPABLE = (
     "slack_weight",
     "coupling",
     "correction_weight",
+    "cost_limit",
+    "multiplier_lr",
 )
 CATEGORICAL = ("coupling",)
 

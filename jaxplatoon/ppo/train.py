@@ -105,7 +105,8 @@ class Hyper(NamedTuple):
     else 0), ``correction_loss``, ``correction_loss_actor`` and ``correction_reward``
     (the penalty weights) are :func:`coupling_values` of the config's coupling, so one
     program can train members
-    with different couplings.
+    with different couplings. ``cost_limit`` and ``multiplier_lr`` are ppo_lagrangian's
+    (:mod:`jaxplatoon.ppo.lagrangian`), read before each update's epochs.
     """
 
     lr: object
@@ -122,6 +123,8 @@ class Hyper(NamedTuple):
     correction_loss: object
     correction_loss_actor: object
     correction_reward: object
+    cost_limit: object
+    multiplier_lr: object
 
 
 def coupling_values(coupling: str, weight: float) -> dict:
@@ -172,6 +175,8 @@ def hyper(config: TrainConfig) -> Hyper:
         init_k_feas=config.init_k_feas,
         tau=config.platoon.tau,
         slack_weight=config.slack_weight,
+        cost_limit=config.cost_limit,
+        multiplier_lr=config.multiplier_lr,
     )
 
 
@@ -573,7 +578,7 @@ def update(c: Components, runner: RunnerState):
     extra = {}
     if c.config.is_lagrangian:  # the multiplier learns first, then weighs the cost's advantage
         lagrange, adv, targets, extra = _lagrangian_advantage(
-            c, runner.lagrange, traj, adv, targets
+            c, h, runner.lagrange, traj, adv, targets
         )
         runner = runner._replace(lagrange=lagrange)
     data = jax.tree.map(lambda x: x.reshape((T * B, *x.shape[2:])), (traj, adv, targets))
@@ -585,13 +590,14 @@ def update(c: Components, runner: RunnerState):
     return runner, metrics
 
 
-def _lagrangian_advantage(c: Components, lagrange: dict, traj: Transition, adv, targets):
+def _lagrangian_advantage(c: Components, h: Hyper, lagrange: dict, traj: Transition, adv, targets):
     """ppo_lagrangian's step between GAE and the epochs: the multiplier learns from the
     rollout's finished episodes, then the actor's advantage is the Lagrangian's and the
     targets are the reward critic's and the cost critic's (GAE on the scaled cost)."""
     config = c.config
     done = traj.terminated | traj.truncated
-    lagrange, j_c = lagrangian.learn_multiplier(lagrange, traj.episode_cost, done, config)
+    rule = lagrangian.Settings(config.multiplier, h.cost_limit, h.multiplier_lr, config.pid_gains)
+    lagrange, j_c = lagrangian.learn_multiplier(lagrange, traj.episode_cost, done, rule)
     cost_traj = traj._replace(
         reward=traj.cost * config.reward_scale, value=traj.cost_value,
         next_value=traj.cost_next_value,

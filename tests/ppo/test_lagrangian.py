@@ -92,7 +92,8 @@ def _minibatch(cfg):
         jax.random.split(jax.random.key(4), 32),
     )
     adv, targets = ppo_train.gae(traj, cfg.gamma, cfg.gae_lambda)
-    _, adv, targets, _ = ppo_train._lagrangian_advantage(c, runner.lagrange, traj, adv, targets)
+    h = ppo_train.hyper(cfg)
+    _, adv, targets, _ = ppo_train._lagrangian_advantage(c, h, runner.lagrange, traj, adv, targets)
     flat = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), (traj, adv, targets))
     return c, runner.agent, flat, ep
 
@@ -252,3 +253,21 @@ def test_cli_bad_cost_limits_and_rates_exit_2_with_one_line(tmp_path, capsys, mo
         err = capsys.readouterr().err
         assert code == 2 and len(err.strip().splitlines()) == 1, (args, err)
     assert not any(tmp_path.iterdir())
+
+
+def test_a_sweep_varies_the_cost_limit_and_the_rate_in_one_program():
+    """Swept ``cost_limit`` and ``multiplier_lr`` are each member's own (runner Hyper data):
+    one compiled update, each member's multiplier by its own rule, as trained alone."""
+    from jaxplatoon.ppo.sweep import Sweep, make_sweep_trainer
+
+    cfg = SMALL.replace(num_steps=256, total_timesteps=8 * 256 * 2)
+    grid = (("cost_limit", (0.0, 500.0)), ("multiplier_lr", (0.01, 0.1)))
+    sweep = Sweep(cfg, grid, seeds=(0,))
+    init, update = make_sweep_trainer(sweep)
+    runner, m = jax.jit(update)(jax.jit(init)())
+    for j, member in enumerate(sweep.members()):
+        j_c = float(m["episode_cost"][j])
+        assert float(m["episodes"][j]) > 0
+        want = max(0.0, 0.001 + member["multiplier_lr"] * (j_c - member["cost_limit"]))
+        assert float(m["multiplier"][j]) == pytest.approx(want, rel=1e-5, abs=1e-6), member
+    assert float(m["multiplier"].max()) > 0 and float(m["multiplier"].min()) == 0.0
