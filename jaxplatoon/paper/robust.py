@@ -244,6 +244,17 @@ def _share(region: dict, key: str) -> str:
     return f"{100 * np.mean(region[key]) / region['cells']:.1f}"
 
 
+def _guarantee_cell(g: dict) -> str:
+    """The guarantee's counts; where some episodes start outside the safe set (the claim
+    is for those inside it), the counts of the episodes inside it first, then of all."""
+    counts = f"{g['collided_cav_at_fault']} / {g['infeasible']}"
+    if not g["started_outside"] or "collided_cav_at_fault_inside" not in g:
+        return f"{counts} ({g['episodes']:,}; 0 start outside the safe set)"
+    inside = f"{g['collided_cav_at_fault_inside']} / {g['infeasible_inside']}"
+    return (f"{inside} inside the safe set ({g['episodes']:,}; {g['started_outside']:,} start "
+            f"outside it; all: {counts})")  # fmt: skip
+
+
 def per_vehicle(r: dict, seeds_found: bool = False) -> str:
     """The mean minimum-norm L-inf collision per disturbed vehicle of a row (m/s^2; and
     in brackets the seeds where one was found), or ``none``."""
@@ -278,8 +289,7 @@ def _row(name: str, r: dict, rows: dict) -> list:
         *regions,
         per_vehicle(r),
         f"{np.mean(at_fault):.2f} ({len(at_fault)}/{n})" if at_fault else f"none (0/{n})",
-        f"{g['collided_cav_at_fault']} / {g['infeasible']} ({g['episodes']:,}; "
-        f"{g['started_outside']:,} start outside the safe set)",
+        _guarantee_cell(g),
         "-" if r["train_wall_s"] is None else f"{r['train_wall_s']:.0f}",
     ]
 
@@ -296,7 +306,7 @@ COLUMNS = (
     "S2 region % safe / CAV not at fault",
     "min-norm L-inf collision per disturbed vehicle (m/s^2)",
     "HDV 1 braking that runs the CAV into it (seeds)",
-    "guarantee: CAV at fault / infeasible (episodes)",
+    "guarantee: CAV at fault / infeasible steps (episodes)",
     "train s",
 )
 
