@@ -93,38 +93,75 @@ def falsifier_hits(row: dict) -> tuple[int, float]:
 
 
 def reading(rows: dict) -> dict:
-    """The section's answers, from the numbers: the row safest against the falsifier
-    (fewest searches that found a collision, then the largest mean norm of those), the best
-    return among the rows that never collide in the cases, and safe RL with SI against
-    PPO shielded at test time."""
+    """The section's answers, from the numbers: the rows ranked against the falsifier
+    (fewest searches that found a collision, then the largest mean norm of those; the first
+    is the safest), the best return among the rows that never collide in the cases, and
+    safe RL with SI against PPO shielded at test time."""
     names = list(rows)
     hits = {n: falsifier_hits(rows[n]) for n in names}
-    safest = min(names, key=lambda n: (hits[n][0], -hits[n][1]))
+    ranking = sorted(names, key=lambda n: (hits[n][0], -hits[n][1]))
     clean = [n for n in names if case_collisions(rows[n]) == 0]
     best = max(clean, key=lambda n: np.mean(rows[n]["return"])) if clean else None
-    out = {"safest_vs_falsifier": safest, "best_return_without_case_collisions": best}
+    out = {
+        "safest_vs_falsifier": ranking[0],
+        "falsifier_ranking": ranking,
+        "best_return_without_case_collisions": best,
+    }
     if {"safe_rl_si", "ppo_shielded"} <= set(rows):
         a, b = rows["safe_rl_si"], rows["ppo_shielded"]
         out["layer_vs_shield"] = {
             "return": [float(np.mean(a["return"])), float(np.mean(b["return"]))],
             "case_collisions": [case_collisions(a), case_collisions(b)],
-            "falsifier_hits": [hits["safe_rl_si"][0], hits["ppo_shielded"][0]],
+            "falsifier_hits": [list(hits["safe_rl_si"]), list(hits["ppo_shielded"])],
         }
     return out
+
+
+def _hits_text(row: dict) -> str:
+    found, norm = falsifier_hits(row)
+    searches = sum(len(by["linf"]) for by in row["min_norm"].values())
+    at = f", at a mean L-inf override of {norm:.2f} m/s^2" if found else ""
+    return f"a collision in {found} of {searches} searches{at}"
+
+
+def _layer_vs_shield(v: dict, seed_cases: int) -> str:
+    """Safe RL with SI against PPO's test-time shield, measure by measure."""
+    (ret_l, ret_s), (col_l, col_s) = v["return"], v["case_collisions"]
+    (hit_l, norm_l), (hit_s, norm_s) = v["falsifier_hits"]
+    better = {
+        "return": ret_l > ret_s,
+        "the cases": col_l < col_s,
+        "the falsifier": (hit_l, -norm_l) < (hit_s, -norm_s),
+    }
+    worse = {
+        "return": ret_l < ret_s,
+        "the cases": col_l > col_s,
+        "the falsifier": (hit_l, -norm_l) > (hit_s, -norm_s),
+    }
+    wins = [k for k, b in better.items() if b]
+    losses = [k for k, w in worse.items() if w]
+    verdict = (
+        "beats the test-time shield" if wins and not losses
+        else "does not beat the test-time shield" if losses and not wins
+        else f"is better on {' and '.join(wins)}, worse on {' and '.join(losses)}"
+    )  # fmt: skip
+    return (
+        f"- Training through the layer {verdict}: safe RL with SI returns {ret_l:.0f} against "
+        f"{ret_s:.0f}, collides in {col_l} against {col_s} of {seed_cases} seed-cases, and "
+        f"the falsifier finds a collision in {hit_l} against {hit_s} searches (mean L-inf "
+        f"override {norm_l:.2f} against {norm_s:.2f} m/s^2)."
+    )
 
 
 def words(doc: dict) -> list[str]:
     """:func:`reading` in plain sentences."""
     r, rows, n = doc["reading"], doc["rows"], doc["seeds"]
     label = {k: CONTROLLERS[k].label for k in rows}
-    safest = rows[r["safest_vs_falsifier"]]
-    hits = falsifier_hits(safest)
-    searches = sum(len(by["linf"]) for by in safest["min_norm"].values())
-    found = f"at a mean L-inf override of {hits[1]:.2f} m/s^2" if hits[0] else "none"
+    first, *rest = r.get("falsifier_ranking", [r["safest_vs_falsifier"]])
     out = [
-        f"- Safest against the falsifier: **{label[r['safest_vs_falsifier']]}**: its "
-        f"minimum-norm searches (seeds x disturbed vehicles) found a collision in {hits[0]} "
-        f"of {searches} ({found})."
+        f"- Safest against the falsifier: **{label[first]}**, its minimum-norm searches "
+        f"(seeds x disturbed vehicles) found {_hits_text(rows[first])}"
+        + (f"; next {label[rest[0]]}, {_hits_text(rows[rest[0]])}." if rest else ".")
     ]
     best = r["best_return_without_case_collisions"]
     out.append(
@@ -133,19 +170,7 @@ def words(doc: dict) -> list[str]:
            "none of them is collision-free in the cases.")
     )  # fmt: skip
     if "layer_vs_shield" in r:
-        v = r["layer_vs_shield"]
-        better_return = v["return"][0] >= v["return"][1]
-        safer = v["case_collisions"][0] <= v["case_collisions"][1] and (
-            v["falsifier_hits"][0] <= v["falsifier_hits"][1]
-        )
-        verdict = "beats" if better_return and safer else "does not beat"
-        out.append(
-            f"- Training through the layer {verdict} the test-time shield: safe RL with SI "
-            f"returns {v['return'][0]:.0f} against {v['return'][1]:.0f}, collides in "
-            f"{v['case_collisions'][0]} against {v['case_collisions'][1]} of {4 * n} "
-            f"seed-cases, and the falsifier finds a collision in {v['falsifier_hits'][0]} "
-            f"against {v['falsifier_hits'][1]} searches."
-        )
+        out.append(_layer_vs_shield(r["layer_vs_shield"], 4 * n))
     return out
 
 
@@ -215,6 +240,11 @@ def section(doc: dict | None) -> list[str]:
         "collision per disturbed vehicle (the falsifier, `jaxplatoon.falsify.min_norm`); "
         "the share of steps on which the layer moves the action by more than 1e-3 m/s^2; "
         f"and the wall-clock of training.{ran}",
+        "",
+        "The followers' reduced-order barriers `h_j = s_j - s_c - tau (v_j - v_c)` are 0 at "
+        "the equilibrium (every gap s*, every speed v*), so the cost also counts the noise "
+        "around it; and `h_j >= 0` asks the CAV's margin `s_c - tau v_c` to be no larger "
+        "than its followers' `s_j - tau v_j`, which a CAV can meet by closing on its leader.",
         "",
         table(doc),
         "",
