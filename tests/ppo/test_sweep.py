@@ -39,6 +39,8 @@ GRID = (
     ("slack_weight", (3.0,)),
     ("coupling", ("mean_penalty",)),  # a name: its numbers are traced like the rest
     ("correction_weight", (2.0,)),
+    ("cost_limit", (5.0,)),  # ppo_lagrangian's: traced, unread by safe_rl
+    ("multiplier_lr", (0.01,)),
 )
 QUIET = {"report": lambda s: None}
 
