@@ -225,7 +225,7 @@ def _worst_case(policies, rc: ReproduceConfig, report) -> dict:
     the CAV or a follower collide (:func:`jaxplatoon.paper.robust.min_norm_by_seed`), per
     seed: every seed of a controller searched at once (its policy parameters are the
     search's data)."""
-    s = robust.Settings(radii=rc.falsify_radii, rounds=rc.falsify_rounds, budget=rc.falsify_budget)
+    s = _min_norm_settings(rc)
     out = {}
     for name, (runner, cfg) in policies.items():
         t0 = time.perf_counter()
@@ -411,19 +411,35 @@ def _ablation_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     )  # fmt: skip
 
 
+def _machine() -> str:
+    """This machine and JAX, as the report names them."""
+    return "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine())
+
+
+def _min_norm_settings(rc: ReproduceConfig) -> robust.Settings:
+    """The minimum-norm search's budget of ``rc`` (:func:`jaxplatoon.falsify.min_norm`)."""
+    return robust.Settings(
+        radii=rc.falsify_radii, rounds=rc.falsify_rounds, budget=rc.falsify_budget
+    )
+
+
+def _stage_trainer(out: Path, rc: ReproduceConfig, report):
+    """``train(config, run_name) -> (runner, metrics)`` of a stage: ``rc.seeds`` seeds into
+    ``out/runs/<run_name>``, a complete run reused (:func:`_train_one`)."""
+    return lambda cfg, name: _train_one(cfg, rc.seeds, out / "runs" / name, report)
+
+
 def _robust_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     """ "Robust to the car ahead" (:func:`jaxplatoon.paper.robust.run`); the paper barrier's
     rows are the training stage's runs (reused)."""
     report(f"[robust] barriers: {', '.join(b.name for b in rc.barriers)}, {rc.seeds} seeds")
 
-    def train(cfg, name):
-        return _train_one(cfg, rc.seeds, out / "runs" / name, report)
-
+    train = _stage_trainer(out, rc, report)
     doc = robust.run(
         rc.train, rc.barriers, rc.seeds, train, _budget(rc), rc.robust_settings, report,
         rc.robust_controllers,
     )  # fmt: skip
-    doc["machine"] = "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine())
+    doc["machine"] = _machine()
     return doc
 
 
@@ -432,12 +448,10 @@ def _baselines_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     safe RL's rows are the training stage's runs (reused)."""
     report(f"[baselines] {', '.join(rc.baselines)}, {rc.seeds} seeds")
 
-    def train(cfg, name):
-        return _train_one(cfg, rc.seeds, out / "runs" / name, report)
-
-    s = robust.Settings(radii=rc.falsify_radii, rounds=rc.falsify_rounds, budget=rc.falsify_budget)
+    s = _min_norm_settings(rc)
+    train = _stage_trainer(out, rc, report)
     doc = baselines.run(rc.train, rc.seeds, train, _budget(rc), s, report, rc.baselines)
-    doc["machine"] = "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine())
+    doc["machine"] = _machine()
     return doc
 
 
@@ -454,6 +468,7 @@ def _extra_stages(out: Path, rc: ReproduceConfig, report, names=tuple(EXTRA_STAG
     """Run the extra stages ``names`` that ``rc`` asks for: ``(documents, seconds, figure
     file names)``, the figures drawn into ``out/figures``."""
     docs, seconds, drawn = {}, {}, []
+    (out / "figures").mkdir(parents=True, exist_ok=True)
     for name in names:
         field, stage, figure = EXTRA_STAGES[name]
         if not getattr(rc, field):
@@ -474,7 +489,6 @@ def reproduce_only(stage: str, out="results", rc: ReproduceConfig = FULL, report
     if not path.is_file():
         raise ValueError(f"{path}: no reproduction to add to; run `make reproduce` first")
     metrics = json.loads(path.read_text())
-    (out / "figures").mkdir(parents=True, exist_ok=True)
     docs, seconds, drawn = _extra_stages(out, rc, report, (stage,))
     metrics.update(docs)
     metrics["stages"].update(seconds)
@@ -514,7 +528,7 @@ def _metrics(trained: dict, results: dict, rc: ReproduceConfig, figures: list) -
     return {
         # how long each training run used here took when it was trained (None: unrecorded)
         "train_wall_s": {n: m.get("wall_s") for n, (_, m, _) in trained.items()},
-        "machine": "{cpu}, {cores} cores, jax {jax} ({backend}), {date}".format(**machine()),
+        "machine": _machine(),
         "config": {
             "budget": "smoke (tiny)" if rc.smoke else "paper preset",
             "seeds": rc.seeds,
@@ -551,7 +565,6 @@ def reproduce(out="results", rc: ReproduceConfig = FULL, report=print) -> dict:
         t = time.perf_counter()
         ablation_doc = _ablation_stage(out, rc, report)
         stages["ablation"] = time.perf_counter() - t
-    (out / "figures").mkdir(parents=True, exist_ok=True)
     extra, seconds, extra_figures = _extra_stages(out, rc, report)
     stages.update(seconds)
     t = time.perf_counter()

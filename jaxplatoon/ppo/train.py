@@ -438,10 +438,8 @@ def env_step(
     cost, lagrange, costs = info["cost"], runner.lagrange, {}
     if config.is_lagrangian:
         lagrange, ep_cost = lagrangian.running_cost(lagrange, cost, done)
-        values = lagrangian.cost_values(agent, runner.obs, info["final_obs"])
-        costs = dict(
-            zip(("cost_value", "cost_next_value"), values, strict=True), episode_cost=ep_cost
-        )
+        value_c, next_value_c = lagrangian.cost_values(agent, runner.obs, info["final_obs"])
+        costs = dict(cost_value=value_c, cost_next_value=next_value_c, episode_cost=ep_cost)
     # reward_penalty: the layer's correction of the executed sample costs learning reward
     learn_reward = reward - _weighted(h.correction_reward, u_safe**2)
     tr = Transition(
