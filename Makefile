@@ -2,6 +2,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+SUMO_STAMP := $(VENV)/.sumo
 
 .PHONY: train test bench reproduce lint format clean
 
@@ -17,7 +18,12 @@ train: $(STAMP)
 reproduce: $(STAMP)
 	$(PY) -m jaxplatoon reproduce $(ARGS)
 
-test: $(STAMP)
+# The tests of jaxplatoon.sumo run SUMO itself: the sumo extra (about 1 GB) for them only
+$(SUMO_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[sumo]'
+	touch $(SUMO_STAMP)
+
+test: $(STAMP) $(SUMO_STAMP)
 	$(PY) -m pytest -n 2 --dist loadgroup -q --durations=15 --doctest-modules jaxplatoon tests
 
 bench: $(STAMP)

@@ -1,5 +1,5 @@
 """Command line: ``python -m jaxplatoon train|sweep|evaluate|falsify|compare|animate|si-eval|
-reproduce ...``.
+sumo|reproduce ...``.
 
 The subcommands are the rows of :data:`COMMANDS` (each its options and its handler); the
 training options are generated from :class:`~jaxplatoon.ppo.config.TrainConfig`'s fields
@@ -353,18 +353,19 @@ def _add_trained_options(parser, what: str) -> None:
     )  # fmt: skip
 
 
-def _trained(args):
+def _trained(args, load=None):
     """``(config, policy)`` of ``--run-dir`` or ``--pretrained``, behind the safety layer
     where ``--controller`` names a shield (``ppo_shielded``); None where neither is given.
-    Both at once is a ``ValueError``."""
+    Both at once is a ``ValueError``. ``load``: :func:`load_parts` for ``(config, parts)``."""
+    load = load or _load_trained
     if args.run_dir is not None and args.pretrained is not None:
         raise ValueError("give --run-dir or --pretrained, not both")
     shield = getattr(args, "controller", None)
     shield = shield if shield in SHIELDS else None
     if args.pretrained is not None:
-        return _load_trained(pretrained=args.pretrained, shield=shield)
+        return load(pretrained=args.pretrained, shield=shield)
     if args.run_dir is not None:
-        return _load_trained(run_dir=args.run_dir, shield=shield)
+        return load(run_dir=args.run_dir, shield=shield)
     if shield is not None:
         raise ValueError(f"{shield} shields a trained actor: give --run-dir or --pretrained")
     return None
@@ -373,7 +374,15 @@ def _trained(args):
 def _load_trained(run_dir=None, pretrained=None, shield=None):
     """``(config, policy)`` of a run directory's newest checkpoint or a shipped name; with
     ``shield`` (a :data:`~jaxplatoon.controllers.SHIELDS` name) its actor behind the layer."""
-    from jaxplatoon.ppo.train import PolicyParts, trained_policy
+    from jaxplatoon.ppo.train import trained_policy
+
+    cfg, parts = load_parts(run_dir, pretrained, shield)
+    return cfg, trained_policy(parts, cfg)
+
+
+def load_parts(run_dir=None, pretrained=None, shield=None):
+    """``(config, PolicyParts)`` of what :func:`_load_trained` loads."""
+    from jaxplatoon.ppo.train import PolicyParts
 
     if pretrained is not None:
         from jaxplatoon.pretrained import load_pretrained
@@ -389,7 +398,7 @@ def _load_trained(run_dir=None, pretrained=None, shield=None):
         if SHIELDS[shield] != cfg.controller:
             raise ValueError(f"{shield} shields a {SHIELDS[shield]} actor, not {cfg.controller}")
         cfg = cfg.shield()
-    return cfg, trained_policy(parts, cfg)
+    return cfg, parts
 
 
 def _evaluate_args(e) -> None:
@@ -730,6 +739,16 @@ COMMANDS = {
     "si-eval": Command(
         _si_eval_args, _si_eval, "acceleration-prediction MSE of learned SI and RLS"
     ),
+    "sumo": Command(
+        lambda p: _sumo().add_arguments(p), lambda a: _sumo().run(a),
+        "drive a controller among SUMO's drivers, beside our simulator",
+        "Run one controller through one scenario in SUMO (the sumo extra: pip install "
+        "'jaxplatoon[sumo]'), its HDVs driven by SUMO's car-following model, and in our "
+        "simulator. The CAV's controller, safety layer and online SI act on SUMO's state at "
+        "every step. Writes sumo.json, sumo.md (collisions by responsibility, gaps, h_c, "
+        "the layer's activity, SI error, string stability), sumo.png and trajectories.npz "
+        "to --out.",
+    ),
     "reproduce": Command(
         _reproduce_args, _reproduce,
         "train the paper's controllers over seeds and regenerate its evidence",
@@ -739,6 +758,12 @@ COMMANDS = {
         "and, once complete, are reused.",
     ),
 }  # fmt: skip
+
+
+def _sumo():
+    from jaxplatoon.sumo import command
+
+    return command
 
 
 def _process_args(p) -> None:

@@ -159,6 +159,10 @@ CAR_FOLLOWING = {"ovm": True, "idm": False}
 # The CAV barriers of the safety layer (jaxplatoon.barriers.BARRIERS, keyed by these names):
 # the paper's h_c = s_c - tau v_c, and one robust to the car ahead braking at up to b_lead.
 BARRIERS = ("paper", "robust")
+# How a step moves positions (jaxplatoon.dynamics.euler_step): from the speeds at t (the
+# paper's explicit Euler), or from those at t + 1 (semi-implicit Euler, SUMO's default
+# update; jaxplatoon.sumo).
+POSITION_UPDATES = ("explicit", "semi_implicit")
 
 
 @dataclass(frozen=True)
@@ -193,6 +197,7 @@ class PlatoonConfig:
     barrier: str = field(default="robust", metadata={"optional": True, "missing": "paper"})
     b_lead: float = field(default=5.0, metadata={"optional": True})
     standstill_gap: float = field(default=2.0, metadata={"optional": True})
+    position_update: str = field(default="explicit", metadata={"optional": True})
 
     def __post_init__(self):
         _finite(self)
@@ -227,6 +232,12 @@ class PlatoonConfig:
         require(self.init_noise >= 0, self, "init_noise", ">= 0")
         require(self.v_star <= self.ovm.v_max, self, "v_star", f"<= ovm.v_max = {self.ovm.v_max}")
         require(self.barrier in BARRIERS, self, "barrier", f"one of {BARRIERS}")
+        require(
+            self.position_update in POSITION_UPDATES,
+            self,
+            "position_update",
+            f"one of {POSITION_UPDATES}",
+        )
         require(self.b_lead > 0, self, "b_lead", "> 0 (m/s^2, the car ahead's braking bound)")
         require(self.standstill_gap > 0, self, "standstill_gap", "> 0 (m)")
         if self.barrier == "robust":

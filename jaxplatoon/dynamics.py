@@ -3,7 +3,9 @@
 State: spacings ``s`` (n,) with ``s[i]`` the gap from vehicle i to vehicle i-1 (``s[0]`` is
 unused and stays constant) and speeds ``v`` (n,). One step, from all accelerations at t:
 ``v_i(t+1) = max(0, v_i + dt a_i)``, ``s_i(t+1) = s_i + dt (v_{i-1}(t) - v_i(t))``; the head's
-speed is also capped at ``v_max``.
+speed is also capped at ``v_max``. With ``semi_implicit`` the spacings move by the new speeds,
+``s_i(t+1) = s_i + dt (v_{i-1}(t+1) - v_i(t+1))``: SUMO's default ("Euler") update, which
+:mod:`jaxplatoon.sumo` checks against (``PlatoonConfig.position_update``).
 """
 
 from __future__ import annotations
@@ -24,11 +26,15 @@ def hdv_accelerations(model: str, s: jax.Array, v: jax.Array, cf_params) -> jax.
     return a.at[0].set(0.0)
 
 
-def euler_step(s: jax.Array, v: jax.Array, a: jax.Array, dt, v_max_head):
-    """One explicit-Euler step from accelerations ``a`` (n,) at time t; returns (s, v) at t+1."""
+def euler_step(s: jax.Array, v: jax.Array, a: jax.Array, dt, v_max_head, semi_implicit=False):
+    """One Euler step from accelerations ``a`` (n,) at time t; returns (s, v) at t+1.
+
+    Positions move by the speeds at t (explicit), or with ``semi_implicit`` (a Python bool)
+    by those at t + 1."""
     v_next = jnp.maximum(0.0, v + dt * a)
     v_next = v_next.at[0].set(jnp.minimum(v_next[0], v_max_head))
-    ds = jnp.concatenate([jnp.zeros_like(v[:1]), v[:-1] - v[1:]])
+    w = v_next if semi_implicit else v
+    ds = jnp.concatenate([jnp.zeros_like(w[:1]), w[:-1] - w[1:]])
     return s + dt * ds, v_next
 
 

@@ -60,6 +60,7 @@ class EnvParams:
     episode_steps: int = struct.field(pytree_node=False, default=400)
     model: str = struct.field(pytree_node=False, default="ovm")
     barrier: str = struct.field(pytree_node=False, default="paper")  # jaxplatoon.barriers
+    position_update: str = struct.field(pytree_node=False, default="explicit")  # dynamics
 
 
 @struct.dataclass
@@ -118,6 +119,7 @@ def make_params(
         episode_steps=config.episode_steps,
         model=config.model,
         barrier=config.barrier,
+        position_update=config.position_update,
     )
 
 
@@ -215,7 +217,8 @@ def transition(state: EnvState, u: jax.Array, a_head: jax.Array, params: EnvPara
         params.a_min,
         params.a_max,
     )
-    s, v = euler_step(state.s, state.v, a, params.dt, params.v_max_head)
+    semi_implicit = params.position_update == "semi_implicit"
+    s, v = euler_step(state.s, state.v, a, params.dt, params.v_max_head, semi_implicit)
     return EnvState(s=s, v=v, t=state.t + 1), a
 
 

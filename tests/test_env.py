@@ -1,5 +1,6 @@
 """Properties of the car-following models, the dynamics and the environment."""
 
+import functools
 import math
 
 import chex
@@ -424,3 +425,26 @@ def test_the_case_studies_are_defined_once_and_titled_from_their_fields():
     ]
     d = scenarios.surge_behind(vehicle=4, accel=2.5, t_accel=3.0, t_hold=1.5)
     assert scenarios.describe(d) == "S2 surge behind (HDV 4, +2.5 m/s^2, 3 s + 1.5 s)"
+
+
+def test_semi_implicit_positions_lag_by_dt_times_the_speed_change():
+    """The two position updates, driven by the same accelerations under jit: the speeds are
+    equal and each gap differs by dt times the change of its relative speed (SUMO's Euler
+    against ours, jaxplatoon.sumo.check), whatever the accelerations."""
+    a = jax.random.uniform(jax.random.key(0), (60, 5), minval=-3.0, maxval=3.0)
+    s0, v0 = jnp.full(5, 20.0), jnp.full(5, 15.0)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def run(semi):
+        def body(c, a_t):
+            s, v = jp.euler_step(*c, a_t, 0.1, 30.0, semi)
+            return (s, v), None
+
+        return jax.lax.scan(body, (s0, v0), a)[0]
+
+    (s_e, v_e), (s_i, v_i) = run(False), run(True)
+    np.testing.assert_array_equal(v_e, v_i)
+    rel = lambda v: jnp.concatenate([jnp.zeros(1), v[:-1] - v[1:]])  # noqa: E731
+    np.testing.assert_allclose(s_i - s_e, 0.1 * (rel(v_i) - rel(v0)), atol=1e-4)
+    with pytest.raises(ValueError, match="position_update must be one of"):
+        jp.PlatoonConfig(position_update="ballistic")

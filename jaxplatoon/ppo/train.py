@@ -307,13 +307,26 @@ def trained_policy(runner, config: TrainConfig):
     authors' "safe RL without SI" (their SI-trained actor with the nominal model).
     Its extras hold ``u_safe`` (u - mu), ``infeasible``, ``h_cav`` and ``active`` (the
     rows binding at the mean, :func:`jaxplatoon.safety.row_names` order)."""
-    agent = jax.lax.stop_gradient(runner.agent)
-    c = components(config)
+    act = identifying_policy(runner, config)
     si_state = runner.si_state
-    if c.estimator.platoon_axis is not None and si_state is not None:
+    if act.estimator.platoon_axis is not None and si_state is not None:
         si_state = jax.tree.map(lambda x: x[0], si_state)  # platoon 0's drivers' models
 
     def policy(key, obs, state, env_params):
+        return act(si_state, key, obs, state, env_params)
+
+    return policy
+
+
+def identifying_policy(runner, config: TrainConfig):
+    """:func:`trained_policy` with the identification state an argument:
+    ``policy(si_state, key, obs, state, env_params) -> (u, extras)``, ``si_state`` one
+    platoon's (for per-platoon models, a slice of the runner's). ``policy.estimator`` is
+    the config's :class:`jaxplatoon.si.Estimator`, to go on identifying online."""
+    agent = jax.lax.stop_gradient(runner.agent)
+    c = components(config)
+
+    def policy(si_state, key, obs, state, env_params):
         del key
         f_hat = c.estimator.predict(si_state, state, env_params)
         mu = Actor().apply(agent["actor"], obs, env_params.a_min, env_params.a_max)
@@ -327,6 +340,7 @@ def trained_policy(runner, config: TrainConfig):
             "active": safety.active_rows(info_mean),  # rows binding at the mean
         }
 
+    policy.estimator = c.estimator
     return policy
 
 
