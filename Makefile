@@ -18,7 +18,7 @@ train: $(STAMP)
 reproduce: $(STAMP)
 	$(PY) -m jaxplatoon reproduce $(ARGS)
 
-# The tests of jaxplatoon.sumo run SUMO itself: the sumo extra (about 1 GB) for them only
+# The tests and the benchmark of jaxplatoon.sumo run SUMO itself: the sumo extra (about 1 GB)
 $(SUMO_STAMP): $(STAMP)
 	$(PY) -m pip install -q -e '.[sumo]'
 	touch $(SUMO_STAMP)
@@ -26,9 +26,9 @@ $(SUMO_STAMP): $(STAMP)
 test: $(STAMP) $(SUMO_STAMP)
 	$(PY) -m pytest -n 2 --dist loadgroup -q --durations=15 --doctest-modules jaxplatoon tests
 
-bench: $(STAMP)
+bench: $(STAMP) $(SUMO_STAMP)
 	$(PY) benchmarks/env_throughput.py
-	@for b in qp_throughput train_throughput memory compile_profile; do \
+	@for b in qp_throughput train_throughput memory compile_profile sumo_bridge; do \
 	  if [ -f benchmarks/$$b.py ]; then $(PY) benchmarks/$$b.py || exit 1; fi; done
 	$(PY) benchmarks/report.py
 

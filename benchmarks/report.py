@@ -45,6 +45,7 @@ TABLES = (
     "memory",
     "si_mse",
     "compile_profile",
+    "sumo_bridge",
 )
 
 

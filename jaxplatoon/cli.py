@@ -24,6 +24,7 @@ from jaxplatoon.controllers import BUILTIN, LEARNING_CONTROLLERS, SHIELDS
 from jaxplatoon.ppo.config import COUPLINGS, MULTIPLIERS, PRESETS, TrainConfig
 from jaxplatoon.safety import FILTER_METHODS
 from jaxplatoon.si import ESTIMATORS
+from jaxplatoon.trained import add_trained_options, from_args, load_trained
 
 # The TrainConfig fields train and sweep set (the flag is the field's name with dashes),
 # with their help; the type comes from the field's default, the choices from CHOICES.
@@ -342,67 +343,8 @@ def _sweep(args) -> int:
 # ---- evaluate, si-eval, reproduce ---------------------------------------------------------
 
 
-def _add_trained_options(parser, what: str) -> None:
-    """``--run-dir`` and ``--pretrained``: where a trained controller comes from."""
-    from jaxplatoon.pretrained import NAMES
-
-    parser.add_argument("--run-dir", help=f"a run directory (its newest checkpoint is {what})")
-    parser.add_argument(
-        "--pretrained", choices=NAMES, help="a controller shipped with the package "
-        "(paper preset, seed 0; no training needed)",
-    )  # fmt: skip
-
-
-def _trained(args, load=None):
-    """``(config, policy)`` of ``--run-dir`` or ``--pretrained``, behind the safety layer
-    where ``--controller`` names a shield (``ppo_shielded``); None where neither is given.
-    Both at once is a ``ValueError``. ``load``: :func:`load_parts` for ``(config, parts)``."""
-    load = load or _load_trained
-    if args.run_dir is not None and args.pretrained is not None:
-        raise ValueError("give --run-dir or --pretrained, not both")
-    shield = getattr(args, "controller", None)
-    shield = shield if shield in SHIELDS else None
-    if args.pretrained is not None:
-        return load(pretrained=args.pretrained, shield=shield)
-    if args.run_dir is not None:
-        return load(run_dir=args.run_dir, shield=shield)
-    if shield is not None:
-        raise ValueError(f"{shield} shields a trained actor: give --run-dir or --pretrained")
-    return None
-
-
-def _load_trained(run_dir=None, pretrained=None, shield=None):
-    """``(config, policy)`` of a run directory's newest checkpoint or a shipped name; with
-    ``shield`` (a :data:`~jaxplatoon.controllers.SHIELDS` name) its actor behind the layer."""
-    from jaxplatoon.ppo.train import trained_policy
-
-    cfg, parts = load_parts(run_dir, pretrained, shield)
-    return cfg, trained_policy(parts, cfg)
-
-
-def load_parts(run_dir=None, pretrained=None, shield=None):
-    """``(config, PolicyParts)`` of what :func:`_load_trained` loads."""
-    from jaxplatoon.ppo.train import PolicyParts
-
-    if pretrained is not None:
-        from jaxplatoon.pretrained import load_pretrained
-
-        ctrl = load_pretrained(pretrained)
-        cfg, parts = ctrl.config, ctrl.parts
-    else:
-        from jaxplatoon.ppo.checkpoint import load_run
-
-        cfg, runner = load_run(run_dir, report=lambda s: print(s, file=sys.stderr))
-        parts = PolicyParts(runner.agent, runner.si_state)
-    if shield is not None:
-        if SHIELDS[shield] != cfg.controller:
-            raise ValueError(f"{shield} shields a {SHIELDS[shield]} actor, not {cfg.controller}")
-        cfg = cfg.shield()
-    return cfg, parts
-
-
 def _evaluate_args(e) -> None:
-    _add_trained_options(e, "evaluated")
+    add_trained_options(e, "evaluated")
     e.add_argument(
         "--controller", default="car_following", help="a built-in controller, when no "
         "--run-dir or --pretrained is given; with one, a shield (ppo_shielded: the trained "
@@ -417,7 +359,7 @@ def _evaluate(args) -> int:
     from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.evaluation import eval_markdown, evaluate_controllers
 
-    trained = _trained(args)
+    trained = from_args(args)
     if trained is None:
         if args.controller not in BUILTIN:
             return _error(
@@ -479,9 +421,9 @@ def _reproduce_args(r) -> None:
         _add_field(r, name, CONFIG_OPTIONS[name] + " (the trained controllers')")
     r.add_argument("--no-ablation", action="store_true", help="skip the coupling ablation stage")
     r.add_argument(
-        "--only", choices=("robust", "baselines"), help="run one stage into an earlier "
-        "reproduction in --out: robust (the robust barrier's section) or baselines "
-        "(against shielding and constrained RL)",
+        "--only", choices=("robust", "baselines", "sumo"), help="run one stage into an "
+        "earlier reproduction in --out: robust (the robust barrier's section), baselines "
+        "(against shielding and constrained RL) or sumo (in SUMO; the sumo extra)",
     )  # fmt: skip
 
 
@@ -513,7 +455,7 @@ def _reproduce(args) -> int:
 def _falsify_args(f) -> None:
     from jaxplatoon.falsify import SEARCHERS
 
-    _add_trained_options(f, "falsified")
+    add_trained_options(f, "falsified")
     f.add_argument(
         "--controller", help=f"a built-in controller ({', '.join(BUILTIN)}), when no "
         "--run-dir or --pretrained is given",
@@ -553,7 +495,7 @@ def _falsify(args) -> int:
     if args.controller is None or args.controller in SHIELDS:
         if args.layer is not None:
             return _error("--layer applies to a built-in --controller (a run has its own)")
-        cfg, policy = _trained(args)
+        cfg, policy = from_args(args)
         platoon, title = _with_barrier(cfg.platoon, args), CONTROLLERS[cfg.controller].label
         if platoon.barrier != cfg.platoon.barrier:
             title += f" with the {platoon.barrier} barrier"
@@ -628,10 +570,10 @@ def _animate_controller(spec: str):
     from jaxplatoon.pretrained import NAMES
 
     if Path(spec).is_dir():
-        cfg, policy = _load_trained(run_dir=spec)
+        cfg, policy = load_trained(run_dir=spec)
         return f"{CONTROLLERS[cfg.controller].label} ({Path(spec).name})", policy, cfg.platoon
     if spec in NAMES:
-        cfg, policy = _load_trained(pretrained=spec)
+        cfg, policy = load_trained(pretrained=spec)
         return f"{CONTROLLERS[spec].label} (shipped)", policy, cfg.platoon
     if spec in BUILTIN:
         return CONTROLLERS[spec].label, spec, PlatoonConfig()

@@ -16,8 +16,8 @@ Stages, each timed:
 Between them, the coupling ablation (:mod:`jaxplatoon.paper.ablation`) and the stages
 beside the paper's (:data:`EXTRA_STAGES`): "Robust to the car ahead"
 (:mod:`jaxplatoon.paper.robust`) and "Against shielding and constrained RL"
-(:mod:`jaxplatoon.paper.baselines`); :func:`reproduce_only` runs one of them into an
-earlier reproduction.
+(:mod:`jaxplatoon.paper.baselines`) and "In SUMO" (:mod:`jaxplatoon.paper.in_sumo`);
+:func:`reproduce_only` runs one of them into an earlier reproduction.
 
 The case studies and safety regions use each controller's seed-0 policy for the figures
 and every seed for the numbers (mean and 95 % interval over seeds).
@@ -39,7 +39,7 @@ from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
 from jaxplatoon.falsify import MIN_NORM_WINDOW_S
 from jaxplatoon.io import atomic_write_text, machine
-from jaxplatoon.paper import ablation, baselines, figures, robust
+from jaxplatoon.paper import ablation, baselines, figures, in_sumo, robust
 from jaxplatoon.paper.claims import TRAINED
 from jaxplatoon.paper.report import STAT_KEYS, write_report
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
@@ -77,6 +77,8 @@ class ReproduceConfig:
     robust_controllers: tuple = robust.CONTROLLERS
     # "Against shielding and constrained RL"'s learners (() skips it)
     baselines: tuple = baselines.LEARNERS
+    # "In SUMO" (jaxplatoon.paper.in_sumo; None skips it)
+    sumo: in_sumo.Settings | None = in_sumo.Settings()
     # the worst case (jaxplatoon.falsify.min_norm): radii per round, rounds, episodes per ball
     falsify_radii: int = 8
     falsify_rounds: int = 2
@@ -108,6 +110,14 @@ SMOKE = ReproduceConfig(
     barriers=robust.SMOKE_VARIANTS,
     robust_controllers=("safe_rl_si",),
     baselines=baselines.SMOKE_LEARNERS,
+    sumo=in_sumo.Settings(
+        drivers=("idm",),
+        controllers=("car_following",),
+        cases=("S1_hdv1_brakes",),
+        training_episodes=1,
+        agreement=("S1_hdv1_brakes",),
+        steps=120,
+    ),  # fmt: skip
     robust_settings=robust.Settings(
         radii=2, rounds=1, budget=2, guarantee_episodes=256, guarantee_batch=256
     ),
@@ -455,12 +465,21 @@ def _baselines_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     return doc
 
 
+def _sumo_stage(out: Path, rc: ReproduceConfig, report) -> dict:
+    """ "In SUMO" (:func:`jaxplatoon.paper.in_sumo.run`): the shipped controllers, no
+    training."""
+    doc = in_sumo.run(rc.sumo, report)
+    doc["machine"] = _machine()
+    return doc
+
+
 # The stages beside the paper's (skipped where their ReproduceConfig field is empty): per
 # name, the field, the stage and its figure. `reproduce --only NAME` runs one of them into
 # an earlier reproduction.
 EXTRA_STAGES = {
     "robust": ("barriers", _robust_stage, figures.robust_figure),
     "baselines": ("baselines", _baselines_stage, figures.baselines_figure),
+    "sumo": ("sumo", _sumo_stage, in_sumo.figure),
 }
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from jaxplatoon.analysis import fmt_ci
 from jaxplatoon.io import atomic_write_text, markdown_table
-from jaxplatoon.paper import ablation, baselines, robust
+from jaxplatoon.paper import ablation, baselines, in_sumo, robust
 from jaxplatoon.paper.claims import table
 
 # the episode statistics of the report's last table (jaxplatoon.rollout.metrics keys)
@@ -267,6 +267,7 @@ def write_report(metrics: dict, out) -> str:
         *worst_case_section(metrics),
         *robust_section(metrics),
         *baselines.section(metrics.get("baselines")),
+        *in_sumo.section(metrics.get("sumo")),
         "## Figures",
         "",
         *[f"- `{name}`" for name in metrics.get("figures", [])],

@@ -19,10 +19,10 @@ from jaxplatoon.sumo.world import DRIVERS, STEP_METHODS
 
 
 def add_arguments(p) -> None:
-    from jaxplatoon import cli
     from jaxplatoon.sumo.drive import scenario_names
+    from jaxplatoon.trained import add_trained_options
 
-    cli._add_trained_options(p, "driven")
+    add_trained_options(p, "driven")
     p.add_argument(
         "--controller", default="car_following", help="a built-in controller when no "
         "--run-dir or --pretrained is given (car_following: SUMO's driver drives the CAV "
@@ -48,11 +48,11 @@ def add_arguments(p) -> None:
 
 
 def _agent(args):
-    from jaxplatoon import cli
     from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.sumo.drive import builtin_agent, trained_agent
+    from jaxplatoon.trained import from_args, load_parts
 
-    trained = cli._trained(args, load=cli.load_parts)
+    trained = from_args(args, load=load_parts)
     if trained is None:
         return args.controller, builtin_agent(args.controller), PlatoonConfig()
     cfg, parts = trained

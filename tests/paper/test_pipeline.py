@@ -247,3 +247,28 @@ def test_baselines_stage_scores_the_shield_and_lagrangian_ppo_beside_the_paper(s
     assert "## Against shielding and constrained RL" in text and "Safest against" in text
     assert "figures/baselines.png" in metrics["figures"] and "baselines" in metrics["stages"]
     assert (out / "figures" / "baselines.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@IN_SMOKE_GROUP
+@SMOKE_LIMIT
+def test_sumo_stage_is_in_the_smoke_reproduction(smoke):
+    """ "In SUMO" at the smoke budget: the two simulators' IDM agree with SUMO's update and
+    differ with ours, the car-following CAV's episodes in both worlds, the section and its
+    figure; without SUMO the section says why it is skipped."""
+    from jaxplatoon.sumo import available
+
+    out, _, metrics, _ = smoke
+    doc, text = metrics["sumo"], (out / "REPORT.md").read_text()
+    assert "## In SUMO" in text and "figures/sumo.png" in metrics["figures"]
+    assert (out / "figures" / "sumo.png").read_bytes()[:4] == b"\x89PNG"
+    if not available():
+        assert "skipped" in doc and "pip install" in text
+        return
+    by_update = {a["position_update"]: a for a in doc["agreement"]}
+    assert by_update["semi_implicit"]["max_gap_error"] < 1e-3
+    assert by_update["explicit"]["max_gap_error"] > 0.5  # dt times HDV 1's 10 m/s
+    eps = doc["rows"]["car_following"]["episodes"]
+    assert set(eps) == {"training 0", "S1_hdv1_brakes"}
+    assert all(set(e) == {"ours", "idm"} and e["idm"]["steps"] == 120 for e in eps.values())
+    assert set(doc["reading"]["car_following"]["collisions"]) == {"ours", "idm"}
+    assert "car-following" in text and "collisions in ours" in text

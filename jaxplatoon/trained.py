@@ -1,0 +1,68 @@
+"""Where a trained controller comes from, for the commands that drive one: ``--run-dir``
+(a run directory's newest checkpoint) or ``--pretrained`` (a shipped controller), and
+behind the safety layer where ``--controller`` names a shield."""
+
+from __future__ import annotations
+
+import sys
+
+from jaxplatoon.controllers import SHIELDS
+
+
+def add_trained_options(parser, what: str) -> None:
+    """``--run-dir`` and ``--pretrained``: where a trained controller comes from."""
+    from jaxplatoon.pretrained import NAMES
+
+    parser.add_argument("--run-dir", help=f"a run directory (its newest checkpoint is {what})")
+    parser.add_argument(
+        "--pretrained", choices=NAMES, help="a controller shipped with the package "
+        "(paper preset, seed 0; no training needed)",
+    )  # fmt: skip
+
+
+def from_args(args, load=None):
+    """``(config, policy)`` of ``--run-dir`` or ``--pretrained``, behind the safety layer
+    where ``--controller`` names a shield (``ppo_shielded``); None where neither is given.
+    Both at once is a ``ValueError``. ``load``: :func:`load_parts` for ``(config, parts)``."""
+    load = load or load_trained
+    if args.run_dir is not None and args.pretrained is not None:
+        raise ValueError("give --run-dir or --pretrained, not both")
+    shield = getattr(args, "controller", None)
+    shield = shield if shield in SHIELDS else None
+    if args.pretrained is not None:
+        return load(pretrained=args.pretrained, shield=shield)
+    if args.run_dir is not None:
+        return load(run_dir=args.run_dir, shield=shield)
+    if shield is not None:
+        raise ValueError(f"{shield} shields a trained actor: give --run-dir or --pretrained")
+    return None
+
+
+def load_trained(run_dir=None, pretrained=None, shield=None):
+    """``(config, policy)`` of a run directory's newest checkpoint or a shipped name; with
+    ``shield`` (a :data:`~jaxplatoon.controllers.SHIELDS` name) its actor behind the layer."""
+    from jaxplatoon.ppo.train import trained_policy
+
+    cfg, parts = load_parts(run_dir, pretrained, shield)
+    return cfg, trained_policy(parts, cfg)
+
+
+def load_parts(run_dir=None, pretrained=None, shield=None):
+    """``(config, PolicyParts)`` of what :func:`load_trained` loads."""
+    from jaxplatoon.ppo.train import PolicyParts
+
+    if pretrained is not None:
+        from jaxplatoon.pretrained import load_pretrained
+
+        ctrl = load_pretrained(pretrained)
+        cfg, parts = ctrl.config, ctrl.parts
+    else:
+        from jaxplatoon.ppo.checkpoint import load_run
+
+        cfg, runner = load_run(run_dir, report=lambda s: print(s, file=sys.stderr))
+        parts = PolicyParts(runner.agent, runner.si_state)
+    if shield is not None:
+        if SHIELDS[shield] != cfg.controller:
+            raise ValueError(f"{shield} shields a {SHIELDS[shield]} actor, not {cfg.controller}")
+        cfg = cfg.shield()
+    return cfg, parts
