@@ -35,7 +35,7 @@ from jaxplatoon import env, falsify
 from jaxplatoon.evaluation import scenario_suite
 from jaxplatoon.falsify.search import random_search
 from jaxplatoon.ppo import TrainConfig, make_chunk, make_trainer, trained_policy
-from jaxplatoon.ppo.train import PolicyParts
+from jaxplatoon.ppo.policy import PolicyParts
 from jaxplatoon.ppo.sweep import Sweep, make_sweep_trainer
 from jaxplatoon.rollout import simulate
 

@@ -47,6 +47,7 @@ from jaxplatoon.falsify.search import random_search  # noqa: E402
 from jaxplatoon.ppo import PRESETS  # noqa: E402
 from jaxplatoon.ppo import losses  # noqa: E402
 from jaxplatoon.ppo import train as T  # noqa: E402
+from jaxplatoon.ppo.policy import PolicyParts, trained_policy  # noqa: E402
 from jaxplatoon.rollout import simulate  # noqa: E402
 
 TRAINERS = ("ppo", "safe_rl", "safe_rl_si")
@@ -137,17 +138,17 @@ def evaluation_programs(base):
     """``(program, fn, args)`` of the evaluation and the falsifier's search, for the
     policy of a safe_rl_si runner (its agent and SI state are the programs' arguments)."""
     cfg, c, runner = _si_components(base)
-    parts = T.PolicyParts(runner.agent, runner.si_state)
+    parts = PolicyParts(runner.agent, runner.si_state)
     params = env.scenario_batch(env.make_params(cfg.platoon), list(scenario_suite().values()))
     S = jax.tree.leaves(params)[0].shape[0]
     keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(3), S))
 
     def evaluate(parts, params, keys):
-        policy = T.trained_policy(parts, cfg)
+        policy = trained_policy(parts, cfg)
         return simulate(policy, params, keys, batched_params=True)[1]
 
     yield "evaluate: the cases of one controller", evaluate, (parts, params, keys)
-    pol = partial(T.trained_policy, config=cfg)
+    pol = partial(trained_policy, config=cfg)
     prob = falsify.problem(pol, env.make_params(cfg.platoon), cfg.platoon, args=parts)
     tasks = jax.tree.map(lambda v: v[None], falsify.objectives(prob)["h_cav"])
 

@@ -14,7 +14,7 @@ from jaxplatoon.evaluation import eval_markdown, evaluate_controllers
 from jaxplatoon.figures import training_curve
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.train import trained_policy
+from jaxplatoon.ppo.policy import trained_policy
 
 
 def finish_run(config: TrainConfig, runner, rows, run_dir, report=print) -> dict:

@@ -41,7 +41,7 @@ def from_args(args, load=None):
 def load_trained(run_dir=None, pretrained=None, shield=None):
     """``(config, policy)`` of a run directory's newest checkpoint or a shipped name; with
     ``shield`` (a :data:`~jaxplatoon.controllers.SHIELDS` name) its actor behind the layer."""
-    from jaxplatoon.ppo.train import trained_policy
+    from jaxplatoon.ppo.policy import trained_policy
 
     cfg, parts = load_parts(run_dir, pretrained, shield)
     return cfg, trained_policy(parts, cfg)
@@ -49,7 +49,7 @@ def load_trained(run_dir=None, pretrained=None, shield=None):
 
 def load_parts(run_dir=None, pretrained=None, shield=None):
     """``(config, PolicyParts)`` of what :func:`load_trained` loads."""
-    from jaxplatoon.ppo.train import PolicyParts
+    from jaxplatoon.ppo.policy import PolicyParts
 
     if pretrained is not None:
         from jaxplatoon.pretrained import load_pretrained

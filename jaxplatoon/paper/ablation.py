@@ -32,8 +32,8 @@ from jaxplatoon.config import REWARD_PRESETS
 from jaxplatoon.io import atomic_write_text, markdown_table
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.diagnostics import mean_at_equilibrium
+from jaxplatoon.ppo.policy import PolicyParts, trained_policy
 from jaxplatoon.ppo.sweep import Sweep, set_aside_stale, sweep_run
-from jaxplatoon.ppo.train import PolicyParts, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
 from jaxplatoon.safety import gain_summary, row_names

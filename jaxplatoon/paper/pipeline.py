@@ -43,7 +43,7 @@ from jaxplatoon.paper import ablation, baselines, figures, in_sumo, robust
 from jaxplatoon.paper.claims import TRAINED
 from jaxplatoon.paper.report import STAT_KEYS, write_report
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
-from jaxplatoon.ppo.train import PolicyParts, trained_policy
+from jaxplatoon.ppo.policy import PolicyParts, trained_policy
 from jaxplatoon.rollout import metrics as episode_metrics
 from jaxplatoon.rollout import rollout
 from jaxplatoon.scenarios import case_studies

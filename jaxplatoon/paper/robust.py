@@ -28,7 +28,8 @@ from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.io import markdown_table
 from jaxplatoon.paper import ablation
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.train import PolicyParts, components, trained_policy
+from jaxplatoon.ppo.policy import PolicyParts, trained_policy
+from jaxplatoon.ppo.train import components
 from jaxplatoon.safety import row_names
 from jaxplatoon.scenarios import case_studies
 

@@ -2,6 +2,7 @@
 
 Laid out like brax's agents: :mod:`.config` (``TrainConfig``, presets), :mod:`.networks`,
 :mod:`.losses` (GAE, the PPO loss), :mod:`.train` (``make_trainer``, ``make_train``),
+:mod:`.policy` (``trained_policy``, a trained controller from a runner),
 :mod:`.checkpoint` (orbax checkpoints, ``load_run``) and :mod:`.run` (the training loop
 on disk).
 """
@@ -10,6 +11,7 @@ from jaxplatoon.controllers import CONTROLLERS, LEARNING_CONTROLLERS
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
 from jaxplatoon.ppo.losses import gae, ppo_loss
 from jaxplatoon.ppo.networks import Actor, Critic
+from jaxplatoon.ppo.policy import PolicyParts, identifying_policy, trained_policy
 from jaxplatoon.ppo.train import (
     Components,
     RunnerState,
@@ -19,7 +21,6 @@ from jaxplatoon.ppo.train import (
     make_train,
     make_trainer,
     policy_mean,
-    trained_policy,
 )
 
 __all__ = [
@@ -32,6 +33,8 @@ __all__ = [
     "TrainConfig",
     "Transition",
     "Components",
+    "PolicyParts",
+    "identifying_policy",
     "components",
     "gae",
     "make_chunk",

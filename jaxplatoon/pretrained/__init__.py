@@ -5,8 +5,8 @@ Each lives in a folder of this package, ``<name>/``:
 
 - ``config.json``: the run's :class:`~jaxplatoon.ppo.config.TrainConfig` and seed, as a run
   directory holds it;
-- ``policy.npz``: what :func:`~jaxplatoon.ppo.train.trained_policy` reads (a
-  :class:`~jaxplatoon.ppo.train.PolicyParts`): the agent (actor, critic, log-std, CBF
+- ``policy.npz``: what :func:`~jaxplatoon.ppo.policy.trained_policy` reads (a
+  :class:`~jaxplatoon.ppo.policy.PolicyParts`): the agent (actor, critic, log-std, CBF
   gains) and the identification state, leaf by leaf under its tree path. The online
   learner's memory (the learned SI's replay buffer and Adam state) is left out: the
   policy predicts with the final weights and never reads it. Restored, those leaves are
@@ -67,7 +67,7 @@ class Pretrained:
     def policy(self):
         """The controller for :func:`jaxplatoon.simulate` (the mean action through the
         safety layer where it has one)."""
-        from jaxplatoon.ppo.train import trained_policy
+        from jaxplatoon.ppo.policy import trained_policy
 
         return trained_policy(self.parts, self.config)
 
@@ -88,7 +88,7 @@ def policy_arrays(parts) -> dict[str, np.ndarray]:
 
 def _abstract_parts(config, seed: int):
     from jaxplatoon.ppo.checkpoint import abstract_runner
-    from jaxplatoon.ppo.train import PolicyParts
+    from jaxplatoon.ppo.policy import PolicyParts
 
     runner = abstract_runner(config, seed)
     return PolicyParts(runner.agent, runner.si_state)
@@ -165,7 +165,7 @@ def export(run_dir, name: str, root=None, report=print) -> Pretrained:
     from jaxplatoon.io import atomic_write_bytes, atomic_write_text
     from jaxplatoon.ppo import PRESETS
     from jaxplatoon.ppo.checkpoint import load_run, read_config, write_config
-    from jaxplatoon.ppo.train import PolicyParts
+    from jaxplatoon.ppo.policy import PolicyParts
 
     config, seed = read_config(run_dir)
     if config != PRESETS[PRESET].replace(controller=name) or seed != SEED:

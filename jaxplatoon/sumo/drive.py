@@ -49,7 +49,7 @@ def scenario_params(platoon, name: str) -> env.EnvParams:
 
 class Agent(NamedTuple):
     """The CAV's controller as the loop runs it: ``act(si, state, params) -> (u, extras)``,
-    ``observe(si, s, v, v_next, params) -> (si, squared errors (n_pos,))`` (of the
+    ``observe(si, s, v, v_next, t, params) -> (si, squared errors (n_pos,))`` (of the
     prediction at :func:`jaxplatoon.si.positions` before it learns), its initial ``si``,
     and ``drives``: False for the car-following CAV, which each world drives by its own
     driver model (ours, or SUMO's)."""
@@ -69,7 +69,7 @@ def builtin_agent(name: str) -> Agent:
     def act(si_state, state, params):
         return policy(None, env.observation(state, params), state, params)
 
-    def observe(si_state, s, v, v_next, params):
+    def observe(si_state, s, v, v_next, t, params):
         return si_state, jnp.zeros((len(si.positions(params.n, params.cav)),))
 
     return Agent(jax.jit(act), jax.jit(observe), None, name != "car_following")
@@ -78,7 +78,7 @@ def builtin_agent(name: str) -> Agent:
 def trained_agent(config, parts) -> Agent:
     """A trained run's controller (:func:`jaxplatoon.ppo.identifying_policy`) with its
     identification state of platoon 0, identifying online."""
-    from jaxplatoon.ppo.train import identifying_policy
+    from jaxplatoon.ppo.policy import identifying_policy
 
     policy = identifying_policy(parts, config)
     est = policy.estimator
@@ -92,11 +92,12 @@ def trained_agent(config, parts) -> Agent:
     def act(si_state, state, params):
         return policy(one(si_state), None, env.observation(state, params), state, params)
 
-    def observe(si_state, s, v, v_next, params):
+    def observe(si_state, s, v, v_next, t, params):  # step t's key: its replay samples
         x, y = si.transitions(s, v, v_next, params)
         st = env.EnvState(s=s, v=v, t=jnp.int32(0))
         pred = est.predict(one(si_state), st, params)[jnp.array(si.positions(params.n, params.cav))]
-        new, _ = est.observe(jax.random.key(0), si_state, x[None], y[None], jnp.ones((1,), bool))
+        key = jax.random.fold_in(jax.random.key(0), t)
+        new, _ = est.observe(key, si_state, x[None], y[None], jnp.ones((1,), bool))
         return new, (pred - y) ** 2
 
     return Agent(jax.jit(act), jax.jit(observe), state0, True)
@@ -122,7 +123,8 @@ def _loop(agent: Agent, params, s0, v0, steps: int, world_step):
         state = env.EnvState(s=jnp.asarray(s), v=jnp.asarray(v), t=jnp.int32(t))
         u, ex = agent.act(si_state, state, params)
         s_next, v_next, collided = world_step(t, state, float(u), v)
-        si_state, err = agent.observe(si_state, state.s, state.v, jnp.asarray(v_next), params)
+        v_next = jnp.asarray(v_next)
+        si_state, err = agent.observe(si_state, state.s, state.v, v_next, state.t, params)
         S.append(np.asarray(s_next, np.float32))
         V.append(np.asarray(v_next, np.float32))
         extras.append(jax.tree.map(np.asarray, ex))

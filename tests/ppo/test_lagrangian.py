@@ -10,7 +10,7 @@ import pytest
 import jaxplatoon as jp
 from jaxplatoon import barriers, cli, cost, safety
 from jaxplatoon.controllers import as_policy
-from jaxplatoon.ppo import TrainConfig, lagrangian, make_trainer
+from jaxplatoon.ppo import TrainConfig, lagrangian, make_trainer, trained_policy
 from jaxplatoon.ppo import train as ppo_train
 from jaxplatoon.ppo.networks import Actor
 from jaxplatoon.rollout import rollout
@@ -176,8 +176,8 @@ def test_the_shields_action_is_the_layer_applied_to_ppos_mean():
         "ppo_shielded", "learned", True,
     )  # fmt: skip
     assert TrainConfig(controller="ppo", platoon=PAPER).shield().estimator_kind == "nominal"
-    policy = ppo_train.trained_policy(runner, shield)
-    plain = ppo_train.trained_policy(runner, cfg)
+    policy = trained_policy(runner, shield)
+    plain = trained_policy(runner, cfg)
     p = jp.make_params(PAPER)
     eq = jp.equilibrium(p)
     c = ppo_train.components(shield)

@@ -13,7 +13,14 @@ import pytest
 
 import jaxplatoon as jp
 from jaxplatoon import cbf, safety, si
-from jaxplatoon.ppo import PRESETS, TrainConfig, make_train, make_trainer, policy_mean
+from jaxplatoon.ppo import (
+    PRESETS,
+    TrainConfig,
+    make_train,
+    make_trainer,
+    policy_mean,
+    trained_policy,
+)
 from jaxplatoon.ppo import train as ppo_train
 from jaxplatoon.ppo.checkpoint import load_run
 from jaxplatoon.ppo.run import train_run
@@ -171,7 +178,7 @@ def test_per_platoon_rls_in_training_learns_each_platoons_own_drivers():
     neighbour = mse(jax.tree.map(lambda x: jnp.roll(x, 1, axis=0), runner.si_state))
     assert own < 0.25 * neighbour and own < 0.5 * float(jnp.mean(true**2)), (own, neighbour)
     p0 = jp.scenario_params(jax.tree.map(lambda x: x[0], ep), jp.brake_ahead(vehicle=1))
-    traj, met = jp.simulate(ppo_train.trained_policy(runner, cfg), p0, jax.random.key(0))
+    traj, met = jp.simulate(trained_policy(runner, cfg), p0, jax.random.key(0))
     assert np.isfinite(np.asarray(traj.u)).all() and not bool(met["collision"][0])
 
 
