@@ -116,7 +116,8 @@ def _types(platoon: PlatoonConfig, drivers: str) -> str:
 
 
 def write_files(folder: Path, platoon: PlatoonConfig, drivers: str, s0, v0, driven) -> Path:
-    """The network, the routes and SUMO's configuration in ``folder``; the ``.sumocfg``.
+    """The network (``road.net.xml``, built by netconvert) and the routes
+    (``platoon.rou.xml``: the two vehicle types and the platoon) in ``folder``.
 
     ``s0``, ``v0`` (n,): the platoon's gaps (entry 0 unused) and speeds; ``driven`` (n,)
     bool: the vehicles whose speeds we set (type ``set``), the others SUMO's drivers."""
@@ -171,7 +172,11 @@ class SumoWorld:
         self.driven, self.ids = np.asarray(driven, bool), [f"v{i}" for i in range(platoon.n)]
         self.traci = api()
         self._dir = Path(tempfile.mkdtemp(prefix="jaxplatoon_sumo_"))
-        write_files(self._dir, platoon, drivers, s0, v0, self.driven)
+        try:
+            write_files(self._dir, platoon, drivers, s0, v0, self.driven)
+        except BaseException:
+            shutil.rmtree(self._dir, ignore_errors=True)
+            raise
         self._start(step_method, seed)
         self._check_placed(s0, v0)
 
