@@ -35,20 +35,17 @@ import time
 from functools import partial
 
 import jax
+import jax.numpy as jnp
+from _common import RESULTS, machine, save
 
-jax.config.update("jax_enable_compilation_cache", False)  # cold: every compile is real
-
-import jax.numpy as jnp  # noqa: E402
-from _common import RESULTS, machine, save  # noqa: E402
-
-from jaxplatoon import env, falsify, si  # noqa: E402
-from jaxplatoon.evaluation import scenario_suite  # noqa: E402
-from jaxplatoon.falsify.search import random_search  # noqa: E402
-from jaxplatoon.ppo import PRESETS  # noqa: E402
-from jaxplatoon.ppo import losses  # noqa: E402
-from jaxplatoon.ppo import train as T  # noqa: E402
-from jaxplatoon.ppo.policy import PolicyParts, trained_policy  # noqa: E402
-from jaxplatoon.rollout import simulate  # noqa: E402
+from jaxplatoon import env, falsify, si
+from jaxplatoon.evaluation import scenario_suite
+from jaxplatoon.falsify.search import random_search
+from jaxplatoon.ppo import PRESETS
+from jaxplatoon.ppo import losses
+from jaxplatoon.ppo import train as T
+from jaxplatoon.ppo.policy import PolicyParts, trained_policy
+from jaxplatoon.rollout import simulate
 
 TRAINERS = ("ppo", "safe_rl", "safe_rl_si")
 
@@ -191,6 +188,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--only", default="", help="measure only programs containing this text")
     args = ap.parse_args()
+    # cold: every compile is real. Here, not at import: the test suite imports this module,
+    # and a switch at import would turn the cache off for the whole test worker
+    jax.config.update("jax_enable_compilation_cache", False)
     path = RESULTS / "compile_profile.json"
     old = json.loads(path.read_text())["rows"] if path.is_file() else []
     # with --only, the tag's other programs keep their rows (a tag can be measured program by

@@ -21,6 +21,15 @@ bitwise_digests = importlib.import_module("bitwise_digests")
 TINY = TrainConfig(num_envs=4, num_steps=8, total_timesteps=64, update_epochs=1, num_minibatches=2)
 
 
+def test_importing_the_benchmarks_leaves_the_persistent_compilation_cache_on():
+    """Every test worker imports (collects) this module: a benchmark that turned the cache
+    off at import would make every later compile of the worker a cold one."""
+    from conftest import _CACHE
+
+    assert jax.config.jax_enable_compilation_cache
+    assert jax.config.jax_compilation_cache_dir == str(_CACHE)
+
+
 def test_update_profile_pieces_trace():
     c = T.components(TINY)
     runner = jax.eval_shape(lambda k: T.init_runner(c, k), jax.random.key(0))
