@@ -78,9 +78,15 @@ def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
     assert np.abs(flat(g_free["cbf"])).max() < 1e-6
 
 
-def test_training_updates_cbf_gains_and_stays_finite():
+def test_training_updates_cbf_gains_stays_finite_and_the_same_seed_gives_the_same_result():
+    """One program for both (it is the suite's largest: compiled once): the trained gains
+    move and stay in range, and a seed trains bit for bit the same, another seed not."""
     train = jax.jit(make_train(SMALL))
     runner, m = train(jax.random.key(1))
+    again, m_again = train(jax.random.key(1))
+    assert _leaves_equal(runner.agent, again.agent) and _leaves_equal(m, m_again)
+    other, _ = train(jax.random.key(4))
+    assert not _leaves_equal(runner.agent, other.agent)
     # before each update's first minibatch step the policy is the one that acted: the
     # stored log-probs are what the loss recomputes through the layer, ratio 1
     assert float(np.max(np.asarray(m["ratio_first_max_dev"]))) <= 1e-5
@@ -180,15 +186,6 @@ def test_per_platoon_rls_in_training_learns_each_platoons_own_drivers():
     p0 = jp.scenario_params(jax.tree.map(lambda x: x[0], ep), jp.brake_ahead(vehicle=1))
     traj, met = jp.simulate(trained_policy(runner, cfg), p0, jax.random.key(0))
     assert np.isfinite(np.asarray(traj.u)).all() and not bool(met["collision"][0])
-
-
-def test_same_seed_same_result():
-    train = jax.jit(make_train(SMALL))
-    r1, m1 = train(jax.random.key(3))
-    r2, m2 = train(jax.random.key(3))
-    assert _leaves_equal(r1.agent, r2.agent) and _leaves_equal(m1, m2)
-    r3, _ = train(jax.random.key(4))
-    assert not _leaves_equal(r1.agent, r3.agent)
 
 
 def test_vmapped_safe_rl_si_seeds_do_not_interact():
