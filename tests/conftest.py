@@ -20,5 +20,7 @@ from pathlib import Path
 _CACHE = Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax_compilation_cache"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 os.environ.setdefault("JAX_NUM_CPU_DEVICES", "1")
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+# every program, however fast it compiles: the suite compiles about 4,000 programs, 94 % of
+# them in under a second (about 250 s in all), many of them again in later tests
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
