@@ -24,10 +24,10 @@ TINY = TrainConfig(num_envs=4, num_steps=8, total_timesteps=64, update_epochs=1,
 def test_importing_the_benchmarks_leaves_the_persistent_compilation_cache_on():
     """Every test worker imports (collects) this module: a benchmark that turned the cache
     off at import would make every later compile of the worker a cold one."""
-    from conftest import _CACHE
+    import os
 
     assert jax.config.jax_enable_compilation_cache
-    assert jax.config.jax_compilation_cache_dir == str(_CACHE)
+    assert jax.config.jax_compilation_cache_dir == os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 def test_update_profile_pieces_trace():

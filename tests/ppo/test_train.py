@@ -79,7 +79,7 @@ def test_gradients_reach_actor_and_cbf_parameters_through_the_qp(qp):
 
 
 def test_training_updates_cbf_gains_stays_finite_and_the_same_seed_gives_the_same_result():
-    """One program for both (it is the suite's largest: compiled once): the trained gains
+    """One program for both (one of the suite's larger ones, compiled once): the trained gains
     move and stay in range, and a seed trains bit for bit the same, another seed not."""
     train = jax.jit(make_train(SMALL))
     runner, m = train(jax.random.key(1))
