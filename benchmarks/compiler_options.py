@@ -17,6 +17,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 from _common import machine, save
 
@@ -30,11 +31,12 @@ OPTIONS = {  # name: (XLA_FLAGS, jax_disable_most_optimizations)
 }
 
 CHILD = r"""
-import hashlib, json, sys, time
+import json, sys, time
 import jax
 jax.config.update("jax_enable_compilation_cache", False)
 jax.config.update("jax_disable_most_optimizations", sys.argv[3] == "1")
-import jax.numpy as jnp, numpy as np
+import jax.numpy as jnp
+from bitwise_digests import digest
 from jaxplatoon.ppo import PRESETS
 from jaxplatoon.ppo import train as T
 cfg = PRESETS[sys.argv[1]].replace(controller="safe_rl_si")
@@ -51,17 +53,14 @@ for _ in range(int(sys.argv[2])):
     t0 = time.perf_counter()
     runner = jax.block_until_ready(compiled(runner, n)[0])
     runs.append(time.perf_counter() - t0)
-h = hashlib.sha256()
-for x in jax.tree.leaves(runner):
-    if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-        x = jax.random.key_data(x)
-    h.update(np.asarray(x).tobytes())
-print(json.dumps({"compile_s": compile_s, "run_s": min(runs), "digest": h.hexdigest()}))
+print(json.dumps({"compile_s": compile_s, "run_s": min(runs), "digest": digest(runner, "chunk")}))
 """
 
 
 def measure(flags: str, disable_most: bool, preset: str, runs: int) -> dict:
-    env = dict(os.environ, XLA_FLAGS=flags, JAX_NUM_CPU_DEVICES="1")
+    here = str(Path(__file__).resolve().parent)  # the child imports bitwise_digests
+    path = os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_NUM_CPU_DEVICES="1", PYTHONPATH=path)
     args = [sys.executable, "-c", CHILD, preset, str(runs), "1" if disable_most else "0"]
     out = subprocess.run(args, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
