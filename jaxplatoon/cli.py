@@ -21,7 +21,7 @@ from typing import NamedTuple
 from jaxplatoon import process
 from jaxplatoon.config import BARRIERS, REWARD_PRESETS
 from jaxplatoon.controllers import BUILTIN, LEARNING_CONTROLLERS, SHIELDS
-from jaxplatoon.ppo.config import COUPLINGS, MULTIPLIERS, PRESETS, TrainConfig
+from jaxplatoon.ppo.config import CAV_REWARDS, COUPLINGS, CRITICS, MULTIPLIERS, PRESETS, TrainConfig
 from jaxplatoon.safety import FILTER_METHODS
 from jaxplatoon.si import ESTIMATORS
 from jaxplatoon.trained import add_trained_options, from_args, load_trained
@@ -53,6 +53,10 @@ CONFIG_OPTIONS = {
     "multiplier_lr": "ppo_lagrangian: the multiplier's rate of the gradient rule",
     "multiplier_init": "ppo_lagrangian: the multiplier's initial value",
     "pid_gains": "ppo_lagrangian: K_p K_i K_d of the PID rule",
+    "critic": "several CAVs: ippo (each CAV's critic of its own observation, the default) "
+    "or mappo (a centralised critic of the whole platoon)",
+    "cav_reward": "several CAVs: own (each CAV's reward over its own sub-platoon, the "
+    "default) or platoon (the CAVs' mean, shared)",
 }
 CHOICES = {
     "controller": LEARNING_CONTROLLERS,
@@ -60,6 +64,8 @@ CHOICES = {
     "estimator": ESTIMATORS,
     "coupling": tuple(COUPLINGS),
     "multiplier": MULTIPLIERS,
+    "critic": CRITICS,
+    "cav_reward": CAV_REWARDS,
 }
 ALIASES = {"qp_method": ("--qp",)}
 METAVARS = {"nominal_alphas": ("A1", "A2", "A3"), "pid_gains": ("KP", "KI", "KD")}
@@ -119,6 +125,7 @@ def _add_config_options(parser) -> None:
         help="reward shaping: paper (spec section 3) or authors (their platoon_env.py)",
     )
     _add_barrier_options(parser)
+    _add_platoon_options(parser)
     parser.add_argument(
         "--tensorboard", action=argparse.BooleanOptionalAction, default=True, help="write "
         "TensorBoard event files beside metrics.jsonl (default where tensorboardX is "
@@ -137,6 +144,38 @@ def _add_barrier_options(parser) -> None:
         "--b-lead", type=float, dest="b_lead", help="the braking bound of the car ahead the "
         "robust barrier assumes, m/s^2 (default 5)",
     )  # fmt: skip
+
+
+def _positions(text: str) -> tuple[int, ...]:
+    """``2,5,8`` -> (2, 5, 8) (argparse's type of ``--cavs``)."""
+    try:
+        return tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated vehicle indices such as 2,5,8, got {text!r}"
+        ) from None
+
+
+def _add_platoon_options(parser) -> None:
+    """``--platoon-length`` and ``--cavs``: the platoon's size and its CAVs (PlatoonConfig)."""
+    parser.add_argument(
+        "--platoon-length", type=int, dest="platoon_length", help="vehicles in the platoon, "
+        "the head included (default 5)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--cavs", type=_positions, help="the CAVs' positions, e.g. 2,5,8 (0 is the head; "
+        "default 2): several CAVs train one shared actor (docs/multi.md)",
+    )  # fmt: skip
+
+
+def _with_platoon(platoon, args):
+    """``platoon`` with the ``--platoon-length`` and ``--cavs`` given (validated)."""
+    changes = {}
+    if args.platoon_length is not None:
+        changes["n"] = args.platoon_length
+    if args.cavs is not None:
+        changes["cavs"] = args.cavs
+    return platoon.replace(**changes) if changes else platoon
 
 
 def _with_barrier(platoon, args):
@@ -158,7 +197,7 @@ def _config(args) -> TrainConfig:
         platoon = platoon.replace(heterogeneous=True)
     if args.reward is not None:
         platoon = platoon.replace(reward=REWARD_PRESETS[args.reward])
-    platoon = _with_barrier(platoon, args)
+    platoon = _with_platoon(_with_barrier(platoon, args), args)
     if platoon != cfg.platoon:
         changes["platoon"] = platoon
     return cfg.replace(**changes)

@@ -169,7 +169,11 @@ POSITION_UPDATES = ("explicit", "semi_implicit")
 class PlatoonConfig:
     """The platoon, its drivers and the training scenario.
 
-    Vehicles are indexed 0..n-1 front to back; 0 is the head, ``cav`` the single CAV.
+    Vehicles are indexed 0..n-1 front to back; 0 is the head, ``cav`` the CAV. Several
+    CAVs are named by ``cavs`` (sorted positions, at least two; ``cav`` is then the first):
+    each has its own leader (the vehicle ahead of it) and its own followers, the HDVs
+    behind it up to the next CAV (:mod:`jaxplatoon.subplatoons`). ``cavs=(c,)`` is the
+    one-CAV platoon ``cav=c`` and is stored as it.
     """
 
     n: int = 5
@@ -198,10 +202,12 @@ class PlatoonConfig:
     b_lead: float = field(default=5.0, metadata={"optional": True})
     standstill_gap: float = field(default=2.0, metadata={"optional": True})
     position_update: str = field(default="explicit", metadata={"optional": True})
+    cavs: tuple[int, ...] = field(default=(), metadata={"optional": True})
 
     def __post_init__(self):
         _finite(self)
         require(isinstance(self.n, int) and self.n >= 3, self, "n", "an integer >= 3")
+        _check_cavs(self)
         require(
             isinstance(self.cav, int) and 1 <= self.cav <= self.n - 1,
             self,
@@ -258,8 +264,39 @@ class PlatoonConfig:
 
     @property
     def followers(self) -> tuple[int, ...]:
-        """Indices of the HDVs behind the CAV."""
+        """Indices of the HDVs behind the CAV (one CAV; :attr:`sub_platoons` for several)."""
         return tuple(range(self.cav + 1, self.n))
+
+    @property
+    def cav_positions(self) -> tuple[int, ...]:
+        """Every CAV's index, front to back: ``cavs``, or ``(cav,)``."""
+        return self.cavs or (self.cav,)
+
+    @property
+    def sub_platoons(self) -> tuple[tuple[int, int], ...]:
+        """Per CAV ``(first, end)``: its sub-platoon is vehicles ``first .. end - 1``, its
+        leader ``first`` and the CAV ``first + 1``, its followers up to the next CAV."""
+        c = self.cav_positions
+        return tuple((ci - 1, (c[i + 1] if i + 1 < len(c) else self.n)) for i, ci in enumerate(c))
+
+
+def _check_cavs(pc: PlatoonConfig) -> None:
+    """``cavs``: sorted, distinct integers in [1, n-1]; one CAV is stored as ``cav``."""
+    cavs = pc.cavs
+    if isinstance(cavs, list):
+        object.__setattr__(pc, "cavs", cavs := tuple(cavs))
+    require(isinstance(cavs, tuple), pc, "cavs", "a tuple of integer vehicle indices")
+    ints = all(isinstance(c, int) and not isinstance(c, bool) for c in cavs)
+    require(ints, pc, "cavs", "a tuple of integer vehicle indices")
+    require(0 not in cavs, pc, "cavs", "CAV positions without the head (vehicle 0)")
+    in_range = all(1 <= c <= pc.n - 1 for c in cavs)
+    require(in_range, pc, "cavs", f"positions in [1, n-1] = [1, {pc.n - 1}]")
+    require(len(set(cavs)) == len(cavs), pc, "cavs", "distinct positions (no duplicates)")
+    require(list(cavs) == sorted(cavs), pc, "cavs", "sorted front to back")
+    if cavs:  # the first CAV is ``cav``; one CAV is stored as ``cav`` alone
+        object.__setattr__(pc, "cav", cavs[0])
+    if len(cavs) == 1:
+        object.__setattr__(pc, "cavs", ())
 
 
 def config_to_dict(config) -> dict:

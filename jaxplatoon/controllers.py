@@ -23,9 +23,10 @@ Policy = Callable[..., tuple[jax.Array, dict]]
 
 
 def car_following(key, obs, state, params):
-    """The CAV drives by the platoon's car-following model (its own parameters)."""
+    """The CAV drives by the platoon's car-following model (its own parameters); several
+    CAVs (``params.cavs``) each by its own, (k,)."""
     del key, obs
-    c = params.cav
+    c = params.cav if not params.cavs else jnp.asarray(params.cavs)
     cf_c = jax.tree.map(lambda x: x[c] if jnp.ndim(x) else x, params.cf)
     u = _cf_accel(params.model, state.s[c], state.v[c], state.v[c - 1], cf_c)
     return u, {}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxplatoon.car_following import car_following
 
@@ -47,17 +48,19 @@ def assemble_accelerations(
     override_mask: jax.Array,
     override_accel: jax.Array,
     cf_params,
-    cav: int,
+    cav,
     a_min,
     a_max,
 ) -> jax.Array:
     """All vehicles' accelerations (n,): HDVs by their model and the CAV by ``u_cav``, both
     saturated to [a_min, a_max]; the head by ``a_head``; then the scenario overrides.
+    Several CAVs: ``cav`` a tuple of their indices and ``u_cav`` their commands, (k,).
 
     An override is applied as given, unclipped: it is what that driver does (a safety-region
     cell brakes at up to 6 m/s^2, beyond a_min). Only the car-following model's own output
     and the CAV's command are saturated.
     """
     a = hdv_accelerations(model, s, v, cf_params)
-    a = jnp.clip(a.at[cav].set(u_cav), a_min, a_max).at[0].set(a_head)
+    at = cav if isinstance(cav, int) else np.asarray(cav)
+    a = jnp.clip(a.at[at].set(u_cav), a_min, a_max).at[0].set(a_head)
     return jnp.where(override_mask, override_accel, a)

@@ -6,15 +6,21 @@ with auto-reset; ``step_env`` is the same step without the reset. The action is 
 acceleration (m/s^2), saturated to [a_min, a_max]. The reward is computed on the state
 after the step (spec section 3); ``terminated`` is a collision (any spacing <= 0),
 ``truncated`` the time limit.
+
+With several CAVs (``PlatoonConfig.cavs``) the action holds one acceleration per CAV,
+(k,), and the reward is one per CAV, (k,): the paper's reward over the CAV's own
+sub-platoon (:mod:`jaxplatoon.subplatoons`), with the collision penalty where a gap in it
+closed.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from jaxplatoon import scenarios
+from jaxplatoon import scenarios, subplatoons
 from jaxplatoon.car_following import driver_params
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.cost import step_cost
@@ -28,7 +34,8 @@ class RewardParams:
     w_stability: jax.Array
     w_efficiency: jax.Array
     w_safety: jax.Array
-    kappa: jax.Array  # (n_f,) weight of each follower's speed deviation (0: not counted)
+    kappa: jax.Array  # (n_f,) weight of each follower's speed deviation (0: not counted);
+    # several CAVs: (k, M - 2), each CAV's over its view's followers (padded ones 0)
     headway_threshold: jax.Array
     ttc_threshold: jax.Array
     ttc_floor: jax.Array
@@ -61,6 +68,7 @@ class EnvParams:
     model: str = struct.field(pytree_node=False, default="ovm")
     barrier: str = struct.field(pytree_node=False, default="paper")  # jaxplatoon.barriers
     position_update: str = struct.field(pytree_node=False, default="explicit")  # dynamics
+    cavs: tuple = struct.field(pytree_node=False, default=())  # several CAVs: their indices
 
 
 @struct.dataclass
@@ -85,13 +93,22 @@ def make_params(
     n = config.n
     cf = driver_params(config, key)
     r = config.reward
-    n_f = n - 1 - config.cav
-    counted = n_f if r.stability_followers is None else min(r.stability_followers, n_f)
+
+    def kappa(n_f, slots):  # the first ``counted`` of a CAV's n_f followers, in ``slots``
+        counted = n_f if r.stability_followers is None else min(r.stability_followers, n_f)
+        return [r.kappa if j < counted else 0.0 for j in range(slots)]
+
+    if config.cavs:
+        lay = subplatoons.layout(n, config.cavs)
+        n_fs = lay.valid.sum(axis=1) - 2
+        kappas = _f32([kappa(int(n_f), lay.size - 2) for n_f in n_fs])
+    else:
+        kappas = _f32(kappa(n - 1 - config.cav, n - 1 - config.cav))
     reward = RewardParams(
         w_stability=_f32(r.w_stability),
         w_efficiency=_f32(r.w_efficiency),
         w_safety=_f32(r.w_safety),
-        kappa=_f32([r.kappa if j < counted else 0.0 for j in range(n_f)]),
+        kappa=kappas,
         headway_threshold=_f32(r.headway_threshold),
         ttc_threshold=_f32(r.ttc_threshold),
         ttc_floor=_f32(r.ttc_floor),
@@ -120,6 +137,7 @@ def make_params(
         model=config.model,
         barrier=config.barrier,
         position_update=config.position_update,
+        cavs=config.cavs,
     )
 
 
@@ -193,6 +211,24 @@ def reward_terms(state: EnvState, params: EnvParams) -> dict:
     }
 
 
+def cav_reward_terms(state: EnvState, params: EnvParams) -> dict:
+    """:func:`reward_terms` of every CAV over its own sub-platoon, each (k,) (several CAVs)."""
+    lay = subplatoons.layout(params.n, params.cavs)
+    s, v, _ = subplatoons.view(state.s, state.v, state.v, lay)
+    one = subplatoons.view_params(params, lay.size)
+
+    def terms(s, v, kappa):
+        p = one.replace(reward=one.reward.replace(kappa=kappa))
+        return reward_terms(EnvState(s=s, v=v, t=state.t), p)
+
+    return jax.vmap(terms)(s, v, params.reward.kappa)
+
+
+def cav_index(params: EnvParams):
+    """Where the CAV commands go: ``cav``, or with several CAVs their indices (an array)."""
+    return params.cav if not params.cavs else np.asarray(params.cavs)
+
+
 def head_acceleration(key: jax.Array, params: EnvParams) -> jax.Array:
     """The head's random-walk acceleration ``eps ~ N(0, head_noise_std^2)``."""
     return params.head_noise_std * jax.random.normal(key, ())
@@ -208,12 +244,12 @@ def transition(state: EnvState, u: jax.Array, a_head: jax.Array, params: EnvPara
         params.model,
         state.s,
         state.v,
-        jnp.asarray(u, jnp.float32).reshape(()),
+        jnp.asarray(u, jnp.float32).reshape((len(params.cavs),) if params.cavs else ()),
         a_head,
         mask,
         values,
         params.cf,
-        params.cav,
+        params.cavs or params.cav,
         params.a_min,
         params.a_max,
     )
@@ -225,11 +261,12 @@ def transition(state: EnvState, u: jax.Array, a_head: jax.Array, params: EnvPara
 def true_accelerations(state: EnvState, params: EnvParams) -> jax.Array:
     """What every HDV will do at this step (model plus scenario override), (n,).
 
-    The CAV entry is 0 and the head's is its override or 0 (its noise is unpredictable).
-    This is the ``oracle`` estimate for the safety layer.
+    The CAV entries are 0 and the head's is its override or 0 (its noise is
+    unpredictable). This is the ``oracle`` estimate for the safety layer.
     """
-    _, a = transition(state, 0.0, 0.0, params)
-    return a.at[params.cav].set(0.0)
+    u = jnp.zeros((len(params.cavs),) if params.cavs else ())
+    _, a = transition(state, u, 0.0, params)
+    return a.at[cav_index(params)].set(0.0)
 
 
 def step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
@@ -240,17 +277,21 @@ def step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvPara
     (:mod:`jaxplatoon.cost`)."""
     next_state, a = transition(state, action, head_acceleration(key, params), params)
     s = next_state.s
-    terms = reward_terms(next_state, params)
+    terms = (cav_reward_terms if params.cavs else reward_terms)(next_state, params)
     collided_by = jnp.concatenate([jnp.zeros((1,), bool), s[1:] <= 0.0])  # own gap closed
     collided = jnp.any(collided_by)
     # with RewardConfig.terminate_on_collision=False (the authors' protocol) the episode runs
     # on to the time limit after a collision; ``info["collided"]`` still reports it
     terminated = collided if params.reward.terminate_on_collision else jnp.bool_(False)
     truncated = (next_state.t >= params.episode_steps) & ~terminated
-    collision = jnp.where(collided, -params.reward.collision_penalty, 0.0)
+    if params.cavs:  # each CAV's penalty: a gap in its own sub-platoon closed
+        own = subplatoons.own_collisions(collided_by, subplatoons.layout(params.n, params.cavs))
+    else:
+        own = collided
+    collision = jnp.where(own, -params.reward.collision_penalty, 0.0)
     reward = terms["stability"] + terms["efficiency"] + terms["safety"] + collision
     info = dict(terms, collision=collision, collided=collided, collided_by=collided_by)
-    info.update(accel=a, u=a[params.cav], cost=step_cost(s, next_state.v, collided, params))
+    info.update(accel=a, u=a[cav_index(params)], cost=step_cost(s, next_state.v, collided, params))
     return observation(next_state, params), next_state, reward, terminated, truncated, info
 
 

@@ -18,17 +18,23 @@ from jaxplatoon.ppo.policy import trained_policy
 
 
 def finish_run(config: TrainConfig, runner, rows, run_dir, report=print) -> dict:
-    """The training curve and the evaluation of ``runner`` into ``run_dir``; returns the
-    evaluation (also reported as markdown)."""
+    """The training curve and the evaluation of ``runner`` beside car-following into
+    ``run_dir``; returns the evaluation (also reported as markdown). Several CAVs are
+    evaluated by :func:`jaxplatoon.multi.evaluate.evaluate_run`."""
     run_dir = Path(run_dir)
     training_curve(rows, run_dir / "training_curve.png", title=config.controller)
-    ev = evaluate_controllers(
-        {config.controller: trained_policy(runner, config), "car_following": "car_following"},
-        config.platoon,
-        jax.random.key(1234),
-    )
+    if config.platoon.cavs:
+        from jaxplatoon.multi.evaluate import evaluate_run
+
+        ev, md = evaluate_run(config, runner)
+    else:
+        ev = evaluate_controllers(
+            {config.controller: trained_policy(runner, config), "car_following": "car_following"},
+            config.platoon,
+            jax.random.key(1234),
+        )
+        md = eval_markdown(ev)
     atomic_write_text(run_dir / "eval.json", json.dumps(ev, indent=2))
-    md = eval_markdown(ev)
     atomic_write_text(run_dir / "eval.md", md)
     report(md)
     return ev

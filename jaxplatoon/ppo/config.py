@@ -40,6 +40,13 @@ COUPLINGS = {
 # How ppo_lagrangian's multiplier learns (jaxplatoon.ppo.lagrangian.MULTIPLIER_RULES)
 MULTIPLIERS = ("gradient", "pid")
 
+# Several CAVs (jaxplatoon.multi): the critics and rewards of TrainConfig.critic and
+# .cav_reward, and the controllers and couplings its trainer has
+CRITICS = ("ippo", "mappo")
+CAV_REWARDS = ("own", "platoon")
+MULTI_CONTROLLERS = ("ppo", "safe_rl", "safe_rl_si")
+MULTI_COUPLINGS = ("consistent", "authors", "mean_penalty", "reward_penalty")
+
 
 def _finite(x) -> bool:
     return isinstance(x, int | float) and math.isfinite(x)
@@ -103,10 +110,24 @@ class TrainConfig:
     pid_gains: tuple[float, float, float] = field(
         default=(0.1, 0.01, 0.01), metadata={"optional": True}
     )
+    # Several CAVs (PlatoonConfig.cavs; jaxplatoon.multi): one actor shared by every CAV,
+    # its critic ("ippo": each CAV's value of its own observation; "mappo": a centralised
+    # critic of the whole platoon and the CAV's index) and its reward ("own": over its own
+    # sub-platoon; "platoon": the mean over the CAVs, the same for each)
+    critic: str = field(default="ippo", metadata={"optional": True})
+    cav_reward: str = field(default="own", metadata={"optional": True})
 
     def __post_init__(self):
         def need(ok, name, allowed):
             require(ok, self, name, allowed)
+
+        need(self.critic in CRITICS, "critic", f"one of {CRITICS}")
+        need(self.cav_reward in CAV_REWARDS, "cav_reward", f"one of {CAV_REWARDS}")
+        if self.platoon.cavs:  # several CAVs: what jaxplatoon.multi trains
+            need(self.controller in MULTI_CONTROLLERS, "controller",
+                 f"one of {MULTI_CONTROLLERS} with several CAVs")  # fmt: skip
+            need(self.coupling in MULTI_COUPLINGS, "coupling",
+                 f"one of {MULTI_COUPLINGS} with several CAVs")  # fmt: skip
 
         # a shield is a trained controller's config, evaluated behind the layer
         known = (*LEARNING_CONTROLLERS, *SHIELDS)

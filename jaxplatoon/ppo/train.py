@@ -483,13 +483,15 @@ def _actor_penalty(c: Components, h: Hyper, agent, mu, mb: Transition, env_param
     return jnp.mean((mu_fixed - mu) ** 2)
 
 
-def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key):
+def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key, loss=None):
     """``update_epochs`` shuffled passes of minibatch steps over the flattened rollout.
 
     ``data`` is ``(traj, adv, targets)`` flattened to (T*B, ...); per-platoon EnvParams
-    follow each sample's platoon index. Returns ``(agent, opt_state, aux)`` with aux of
-    shape (epochs, minibatches).
+    follow each sample's platoon index. ``loss`` defaults to :func:`loss_fn` (the
+    multi-agent trainer passes its own, :mod:`jaxplatoon.multi.train`). Returns
+    ``(agent, opt_state, aux)`` with aux of shape (epochs, minibatches).
     """
+    loss = loss_fn if loss is None else loss
     config = c.config
     n = config.num_envs * config.num_steps
     env_idx = jnp.tile(jnp.arange(config.num_envs), config.num_steps)
@@ -503,7 +505,7 @@ def sgd_epochs(c: Components, h: Hyper, agent, opt_state, data, env_params, key)
         ep_mb = (
             env_params if _platoon_axis(c) is None else jax.tree.map(lambda x: x[ix], env_params)
         )
-        (_, aux), grads = jax.value_and_grad(partial(loss_fn, c, h), has_aux=True)(
+        (_, aux), grads = jax.value_and_grad(partial(loss, c, h), has_aux=True)(
             agent, tr, a, tg, ep_mb
         )
         updates, opt_state = c.tx.update(grads, opt_state, agent)
@@ -581,6 +583,10 @@ def make_trainer(config: TrainConfig, si_sharding=None):
             f"{SHIELDS[config.controller]} run (evaluate --controller {config.controller} "
             "--run-dir RUN)"
         )
+    if config.platoon.cavs:  # several CAVs: multi-agent PPO with a shared actor
+        from jaxplatoon.multi.train import make_trainer as multi_trainer
+
+        return multi_trainer(config, si_sharding)
     c = components(config, si_sharding)
     return partial(init_runner, c), partial(update, c)
 

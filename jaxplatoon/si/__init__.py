@@ -77,7 +77,8 @@ def make(
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
     options = Options(learned_cfg, rls_cfg, nominal_alphas)
     pc = platoon
-    return MAKERS[kind](pc.n, pc.cav, pc.s_star, pc.v_star, options, per_platoon)
+    cav = pc.cavs or pc.cav  # several CAVs: the drivers every one of them reads
+    return MAKERS[kind](pc.n, cav, pc.s_star, pc.v_star, options, per_platoon)
 
 
 def memory_bytes(state) -> int:

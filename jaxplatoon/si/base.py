@@ -35,10 +35,16 @@ class Estimator(NamedTuple):
     platoon_axis: int | None
 
 
-def positions(n: int, cav: int) -> tuple[int, ...]:
+def positions(n: int, cav) -> tuple[int, ...]:
     """Indices of the HDVs whose model the safety layer reads: the preceding HDV (feasibility
-    constraint, when it is not the head) and every follower (their CBFs)."""
-    return tuple(j for j in (cav - 1, *range(cav + 1, n)) if j >= 1)
+    constraint, when it is not the head) and every follower (their CBFs). With several
+    CAVs (``cav`` a tuple) every CAV's: its leader where that is an HDV, and its own
+    followers up to the next CAV, one model per identified driver."""
+    if isinstance(cav, int):
+        return tuple(j for j in (cav - 1, *range(cav + 1, n)) if j >= 1)
+    ends = (*cav[1:], n)
+    need = {j for c, e in zip(cav, ends, strict=True) for j in (c - 1, *range(c + 1, e))}
+    return tuple(sorted(j for j in need if j >= 1 and j not in cav))
 
 
 def features(s, v, n: int, cav: int, s_star, v_star) -> jax.Array:
@@ -49,8 +55,9 @@ def features(s, v, n: int, cav: int, s_star, v_star) -> jax.Array:
 
 def transitions(s, v, v_next, params):
     """Per position: deviation features (n_pos, 3) and observed accelerations (n_pos,)."""
-    pos = jnp.array(positions(params.n, params.cav))
-    x = features(s, v, params.n, params.cav, params.s_star, params.v_star)
+    cav = params.cavs or params.cav
+    pos = jnp.array(positions(params.n, cav))
+    x = features(s, v, params.n, cav, params.s_star, params.v_star)
     return x, (v_next[pos] - v[pos]) / params.dt
 
 

@@ -1,0 +1,237 @@
+"""Several CAVs in one platoon (jaxplatoon.subplatoons, jaxplatoon.multi): bad CAV
+positions, the equilibrium, each CAV's layer against the one-CAV layer on its own
+sub-platoon (and the paper's layer where there is one CAV), every CAV's robust safe set
+invariant for any braking of the cars ahead within the bound (hypothesis, through the
+simulator's transition), one SI model per identified driver, and multi-agent PPO trained
+through the CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import jaxplatoon as jp
+from jaxplatoon import barriers, cli, env, safety, si, subplatoons
+from jaxplatoon.controllers import car_following
+from jaxplatoon.multi import layer
+from jaxplatoon.scenarios import Profile
+
+TEN = jp.PlatoonConfig(n=10, cavs=(2, 5, 8))
+ACTIONS = {m: safety.make_safe_action(m) for m in ("ipm", "exact")}
+
+
+@pytest.mark.parametrize(
+    "cavs, what",
+    [
+        ((0, 3), "without the head"),
+        ((3, 3), "no duplicates"),
+        ((2, 12), "in [1, n-1] = [1, 9]"),
+        ((5, 2), "sorted"),
+        ((2.0, 5), "integer"),
+    ],
+)
+def test_bad_cav_positions_name_the_problem_in_one_line_and_exit_2(cavs, what, capsys):
+    with pytest.raises(ValueError, match="PlatoonConfig.cavs") as err:
+        jp.PlatoonConfig(n=10, cavs=cavs)
+    assert what in str(err.value) and "\n" not in str(err.value)
+    arg = ",".join(str(c) for c in cavs)
+    try:  # an argument argparse refuses exits from the parser, a bad config from main
+        code = cli.main(["train", "--platoon-length", "10", "--cavs", arg, "--run-dir", "/none"])
+    except SystemExit as exit:
+        code = exit.code
+    line = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in line and line.startswith("jaxplatoon")
+
+
+def test_one_cav_is_the_paper_platoon_and_several_have_their_own_sub_platoons():
+    assert jp.PlatoonConfig(cavs=(2,)) == jp.PlatoonConfig()
+    assert TEN.cav == 2 and TEN.cav_positions == (2, 5, 8)
+    assert TEN.sub_platoons == ((1, 5), (4, 8), (7, 10))
+    lay = subplatoons.layout(10, (2, 5, 8))
+    assert lay.size == 4 and lay.valid.sum(axis=1).tolist() == [4, 4, 3]
+    # one model per identified driver: every CAV's leader (an HDV) and its own followers
+    assert si.positions(10, (2, 5, 8)) == (1, 3, 4, 6, 7, 9)
+    assert si.positions(10, (2, 3, 8)) == (1, 4, 5, 6, 7, 9)  # CAV 3's leader is a CAV
+    assert si.positions(5, 2) == (1, 3, 4)
+
+
+def _random_states(key, n, count):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    s = jnp.clip(20.0 + 8.0 * jax.random.normal(k1, (count, n)), 0.5, None)
+    v = jnp.clip(15.0 + 4.0 * jax.random.normal(k2, (count, n)), 0.0, 30.0)
+    return s, v, jax.random.normal(k3, (count, n)), 6.0 * jax.random.normal(k4, (count, 3))
+
+
+@pytest.mark.parametrize("method, barrier", [("ipm", "robust"), ("exact", "paper")])
+def test_each_cav_layer_is_the_one_cav_layer_on_its_own_sub_platoon(method, barrier):
+    """The padded views change nothing: each CAV's executed action (to float round-off:
+    the batched solve's kernels differ with the number of rows), CBF values and the
+    margins of its real rows equal the one-CAV layer's on its sub-platoon alone."""
+    pc = TEN.replace(barrier=barrier)
+    p, act = env.make_params(pc), ACTIONS[method]
+    theta = layer.initial_theta(p)
+    s, v, f, u = _random_states(jax.random.key(1), pc.n, 64)
+
+    def multi(s, v, f, u):
+        return layer.cav_actions(act, theta, u, jp.EnvState(s=s, v=v, t=jnp.int32(0)), f, p)
+
+    got, info = jax.jit(jax.vmap(multi))(s, v, f, u)
+    lay = subplatoons.layout(pc.n, pc.cavs)
+    for k, (first, end) in enumerate(pc.sub_platoons):
+        m = end - first
+        alone = env.make_params(pc.replace(n=m, cavs=(), cav=1))
+        th = theta.replace(raw_followers=theta.raw_followers[: m - 2])
+
+        def one(s, v, f, u, th=th, alone=alone):
+            return act(th, u, jp.EnvState(s=s, v=v, t=jnp.int32(0)), f, alone)
+
+        sl = slice(first, end)
+        want, w_info = jax.jit(jax.vmap(one))(s[:, sl], v[:, sl], f[:, sl], u[:, k])
+        np.testing.assert_allclose(got[:, k], want, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(info.h_cav[:, k], w_info.h_cav)
+        rows = [0, *range(1, m - 1), -3, -2, -1]  # the CAV's, its followers', the hard ones
+        np.testing.assert_allclose(
+            np.asarray(info.margins[:, k])[:, rows], w_info.margins, rtol=1e-5, atol=1e-4
+        )
+        padded = np.asarray(info.margins[:, k, m - 1 : lay.size - 1])  # never binds
+        assert padded.size == 0 or float(padded.min()) > 100.0
+
+
+def test_with_one_cav_the_view_is_the_papers_layer_exactly():
+    """The view machinery on a one-CAV platoon (the paper's: CAV 2 of 5) gives the paper's
+    layer bit for bit: the view from the CAV's leader on is all the layer reads."""
+    p = env.make_params(jp.PlatoonConfig())
+    theta = safety.initial_theta(p)
+    s, v, f, u = _random_states(jax.random.key(2), 5, 64)
+    for act in ACTIONS.values():
+
+        def view(s, v, f, u, act=act):
+            st = jp.EnvState(s=s, v=v, t=jnp.int32(0))
+            return layer.cav_actions(act, theta, u[:1], st, f, p.replace(cavs=(2,)))[0][0]
+
+        def paper(s, v, f, u, act=act):
+            return act(theta, u[0], jp.EnvState(s=s, v=v, t=jnp.int32(0)), f, p)[0]
+
+        np.testing.assert_array_equal(
+            jax.jit(jax.vmap(view))(s, v, f, u), jax.jit(jax.vmap(paper))(s, v, f, u)
+        )
+
+
+def test_a_platoon_whose_cavs_are_at_equilibrium_stays_there():
+    """20 vehicles, CAVs 3, 9 and 15: car-following commands through every CAV's layer
+    from the equilibrium, no noise: 300 steps later every spacing and speed is where it
+    was, no layer corrected anything and every reward is the equilibrium's."""
+    pc = jp.PlatoonConfig(n=20, cavs=(3, 9, 15), head_noise_std=0.0)
+    p = env.make_params(pc)
+    theta = layer.initial_theta(p)
+    est = si.make("oracle", pc)
+
+    def body(state, k):
+        u, _ = car_following(k, None, state, p)
+        u_safe, info = layer.cav_actions(
+            ACTIONS["ipm"], theta, u, state, est.predict(None, state, p), p
+        )
+        _, nxt, reward, term, _, _ = env.step_env(k, state, u_safe, p)
+        return nxt, (jnp.max(jnp.abs(u_safe - u)), reward, term)
+
+    eq = env.equilibrium(p)
+    last, (corr, reward, term) = jax.jit(
+        lambda: jax.lax.scan(body, eq, jax.random.split(jax.random.key(0), 300))
+    )()
+    np.testing.assert_allclose(last.s, eq.s, atol=1e-5)
+    np.testing.assert_allclose(last.v, eq.v, atol=1e-5)
+    assert float(jnp.max(corr)) < 1e-4 and not bool(jnp.any(term))
+    assert reward.shape == (300, 3)
+    np.testing.assert_allclose(reward, np.broadcast_to(reward[0], reward.shape), atol=1e-5)
+
+
+SETTINGS = settings(
+    max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+)
+TOL = 1e-3  # m, float32 round-off of h_r
+
+
+def _floats(lo, hi):
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False, width=32)
+
+
+@pytest.fixture(scope="module")
+def one_step():
+    """Every CAV's robust layer at a 10-vehicle state, then the simulator's transition with
+    every HDV (the head too) overridden to its own acceleration within [-b_lead, a_max + 5]."""
+    p = env.make_params(TEN.replace(barrier="robust"))
+    lay = subplatoons.layout(p.n, p.cavs)
+    one = subplatoons.view_params(p, lay.size)
+
+    def run(s, v, u_rl, shares, b_lead):
+        q = p.replace(b_lead=b_lead)
+        state = jp.EnvState(s=s, v=v, t=jnp.int32(0))
+        u, info = layer.cav_actions(ACTIONS["ipm"], layer.initial_theta(q), u_rl, state,
+                                    jnp.zeros(p.n), q)  # fmt: skip
+        hdv = ~np.isin(np.arange(p.n), p.cavs)
+        a = -b_lead + shares * (b_lead + q.a_max + 5.0)
+        nxt, _ = env.transition(state, u, 0.0, q.replace(disturbance=Profile(
+            jnp.asarray(hdv), a[:, None], 1000)))  # fmt: skip
+        s_v, v_v, _ = subplatoons.view(nxt.s, nxt.v, nxt.v, lay)
+        h_next = jax.vmap(lambda s, v: barriers.robust_h(s, v, one.replace(b_lead=b_lead)))(
+            s_v, v_v
+        )
+        return info.h_cav, h_next, info.infeasible
+
+    return jax.jit(run)
+
+
+@given(
+    st.lists(_floats(0.5, 90.0), min_size=10, max_size=10),
+    st.lists(_floats(0.0, 30.0), min_size=10, max_size=10),
+    st.lists(_floats(-50.0, 50.0), min_size=3, max_size=3),
+    st.lists(_floats(0.0, 1.0), min_size=10, max_size=10),
+    st.sampled_from([5.0, 6.0, 8.0]),
+)
+@SETTINGS
+def test_every_cavs_robust_safe_set_is_invariant_whatever_the_cars_ahead_do(
+    one_step, s, v, u_rl, shares, b_lead
+):
+    """From inside its safe set (h_r >= 0) each CAV stays inside after one step, for any
+    acceleration of every HDV with braking within b_lead (the CAV ahead brakes at most at
+    a_min = -5 >= -b_lead), and braking is always feasible."""
+    f = np.float32
+    h, h_next, infeasible = one_step(
+        jnp.asarray(s, f), jnp.asarray(v, f), jnp.asarray(u_rl, f), jnp.asarray(shares, f),
+        f(b_lead),
+    )  # fmt: skip
+    assert not bool(jnp.any(infeasible))
+    inside = np.asarray(h) >= 0
+    assert np.all(np.asarray(h_next)[inside] >= -TOL), (h, h_next)
+
+
+def test_multi_agent_ppo_trains_through_the_cli_and_resumes_from_its_files(tmp_path, capsys):
+    """``train --platoon-length 10 --cavs 2,5,8``: a shared actor over three CAVs, one SI
+    model per identified driver, a complete run directory with the evaluation beside
+    car-following CAVs; its checkpoint restores exactly."""
+    from jaxplatoon.ppo.checkpoint import load_run
+
+    run = tmp_path / "three"
+    args = ["train", "--platoon-length", "10", "--cavs", "2,5,8", "--num-envs", "4",
+            "--num-steps", "16", "--total-timesteps", "128", "--num-minibatches", "2",
+            "--update-epochs", "1", "--updates-per-chunk", "1", "--qp", "exact",
+            "--run-dir", str(run), "--no-tensorboard"]  # fmt: skip
+    assert cli.main(args) == 0
+    assert (run / "status.json").exists()
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and all(np.isfinite(r["policy_loss"]) for r in rows)
+    assert {"mean_return_cav_2", "mean_return_cav_5", "mean_return_cav_8"} <= set(rows[0])
+    ev = json.loads((run / "eval.json").read_text())
+    assert set(ev) == {"safe_rl_si", "car_following"}
+    cases = set(ev["safe_rl_si"]) - {"training scenario"}
+    assert "HDV 4 brakes ahead of CAV 5" in cases and "HDV 9 surges behind CAV 8" in cases
+    assert len(ev["safe_rl_si"]["head brakes"]["min_h_cav"]) == 3
+    config, runner = load_run(run)
+    assert config.platoon.cavs == (2, 5, 8) and runner.ep_return.shape == (4, 3)
+    models = jax.tree.leaves(runner.si_state)[0]
+    assert models.shape[0] == len(si.positions(10, (2, 5, 8)))  # one per identified driver
+    assert cli.main(args) == 0 and "is complete" in capsys.readouterr().out
