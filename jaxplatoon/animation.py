@@ -384,10 +384,11 @@ def animate_controllers(controllers: dict, path, *, disturbance=None, platoon=No
 
     from jaxplatoon import env
     from jaxplatoon.analysis import case_study
-    from jaxplatoon.config import PlatoonConfig
+    from jaxplatoon.config import PlatoonConfig, require_one_cav
     from jaxplatoon.controllers import as_policy
 
     platoon = PlatoonConfig() if platoon is None else platoon
+    require_one_cav(platoon, "animate")
     params = env.make_params(platoon.replace(heterogeneous=False))
     if disturbance is not None:
         params = env.scenario_params(params, disturbance)

@@ -460,9 +460,10 @@ def _reproduce_args(r) -> None:
         _add_field(r, name, CONFIG_OPTIONS[name] + " (the trained controllers')")
     r.add_argument("--no-ablation", action="store_true", help="skip the coupling ablation stage")
     r.add_argument(
-        "--only", choices=("robust", "baselines", "sumo"), help="run one stage into an "
-        "earlier reproduction in --out: robust (the robust barrier's section), baselines "
-        "(against shielding and constrained RL) or sumo (in SUMO; the sumo extra)",
+        "--only", choices=("robust", "baselines", "sumo", "platoons"), help="run one stage "
+        "into an earlier reproduction in --out: robust (the robust barrier's section), "
+        "baselines (against shielding and constrained RL), sumo (in SUMO; the sumo extra) or "
+        "platoons (several CAVs in longer platoons)",
     )  # fmt: skip
 
 

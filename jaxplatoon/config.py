@@ -299,6 +299,16 @@ def _check_cavs(pc: PlatoonConfig) -> None:
         object.__setattr__(pc, "cavs", ())
 
 
+def require_one_cav(platoon: PlatoonConfig, what: str) -> None:
+    """A one-line ``ValueError`` where ``what`` (a one-CAV analysis) is given a platoon
+    with several CAVs, instead of reading its first CAV alone."""
+    if platoon.cavs:
+        raise ValueError(
+            f"{what} handles one CAV; this platoon has CAVs {platoon.cavs} (several CAVs are "
+            "trained and evaluated by jaxplatoon.multi, docs/multi.md)"
+        )
+
+
 def config_to_dict(config) -> dict:
     """A config dataclass (nested ones included) as plain JSON-ready values."""
     return dataclasses.asdict(config)

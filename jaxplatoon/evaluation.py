@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxplatoon import collisions, env
-from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.config import PlatoonConfig, require_one_cav
 from jaxplatoon.io import markdown_table
 from jaxplatoon.rollout import simulate
 from jaxplatoon.safety import row_names
@@ -33,6 +33,7 @@ def evaluate_controllers(
     ``scenarios`` (default :func:`scenario_suite`): per controller one vmapped call (one
     compilation), ``num_platoons`` platoons of the training scenario then one platoon per
     scenario, each with the key it would get simulated on its own."""
+    require_one_cav(platoon, "evaluate_controllers")
     scenarios = scenario_suite() if scenarios is None else scenarios
     base = env.make_params(platoon.replace(heterogeneous=False))
     dists = list(scenarios.values())

@@ -91,6 +91,10 @@ class PlatoonEnv(gym.Env):
 
     def __init__(self, params: platoon_env.EnvParams | None = None, render_mode=None):
         self.params = platoon_env.make_params() if params is None else params
+        if self.params.cavs:
+            raise ValueError(
+                f"{type(self).__name__} drives one CAV; these params have {self.params.cavs}"
+            )
         if np.ndim(self.params.dt) != 0:
             raise ValueError("PlatoonEnv takes one platoon's EnvParams (no batch axis)")
         if render_mode not in (None, *self.metadata["render_modes"]):
@@ -152,6 +156,10 @@ class PlatoonVectorEnv(VectorEnv):
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
         self.params = platoon_env.make_params() if params is None else params
+        if self.params.cavs:
+            raise ValueError(
+                f"{type(self).__name__} drives one CAV; these params have {self.params.cavs}"
+            )
         p_axis = 0 if batched_params else None
         if batched_params and np.shape(self.params.dt) != (self.num_envs,):
             raise ValueError(

@@ -61,8 +61,11 @@ def kinds(by, cavs: tuple[int, ...]) -> dict:
 def metrics(traj: Trajectory, params) -> dict:
     """One rollout's metrics: ``collision`` and its kinds (:func:`kinds`), ``min_h_cav``
     (k,) every CAV's barrier minimum, ``return`` (k,), ``min_spacing`` (n - 1,) and
-    ``string_stability`` (the tail's speed-deviation energy over the head's)."""
-    lay = subplatoons.layout(params.n, params.cavs)
+    ``string_stability`` (the tail's speed-deviation energy over the largest of the
+    vehicles ahead of the first CAV, as :func:`jaxplatoon.rollout.metrics`). One CAV
+    (``params.cavs`` empty) is its own view, the platoon from its leader on."""
+    cavs = params.cavs or (params.cav,)
+    lay = subplatoons.layout(params.n, cavs)
     one = subplatoons.view_params(params, lay.size)
     s, v = traj.s[1:], traj.v[1:]
     s_v, v_v, _ = jax.vmap(lambda s, v: subplatoons.view(s, v, v, lay))(s, v)
@@ -72,11 +75,11 @@ def metrics(traj: Trajectory, params) -> dict:
     return {
         "collision": jnp.any(by),
         "collision_by": by,
-        **{f"collision_{k}": x for k, x in kinds(by, params.cavs).items()},
+        **{f"collision_{k}": x for k, x in kinds(by, cavs).items()},
         "min_h_cav": jnp.min(h, axis=0),
-        "return": jnp.sum(traj.reward, axis=0),
+        "return": jnp.sum(traj.reward.reshape(traj.reward.shape[0], -1), axis=0),
         "min_spacing": jnp.min(traj.s[:, 1:], axis=0),
-        "string_stability": dev[-1] / jnp.maximum(dev[0], 1e-9),
+        "string_stability": dev[-1] / jnp.maximum(jnp.max(dev[: cavs[0]]), 1e-9),
     }
 
 
@@ -94,9 +97,9 @@ def case_studies(platoon) -> dict:
     return out
 
 
-def evaluate(controllers: dict, platoon, key, num_platoons: int = 64) -> dict:
-    """Metrics of each multi-CAV policy of ``controllers`` on ``num_platoons`` platoons of
-    the training scenario and on each of :func:`case_studies` (one vmapped call each)."""
+def episodes(platoon, key, num_platoons: int = 64):
+    """``(keys, params, case titles)``: ``num_platoons`` platoons of the training scenario,
+    then one per case of :func:`case_studies`, on a leading axis."""
     base = env.make_params(platoon.replace(heterogeneous=False))
     cases = case_studies(platoon)
     B = num_platoons
@@ -106,10 +109,22 @@ def evaluate(controllers: dict, platoon, key, num_platoons: int = 64) -> dict:
         env.scenario_batch(base, list(cases.values())),
     )
     keys = jnp.concatenate([jax.random.split(key, B), jax.random.split(key, len(cases))])
-    out = {}
+    return keys, params, tuple(cases)
+
+
+def run_episodes(policy, keys, params):
+    """:func:`metrics` of ``policy`` on every episode of :func:`episodes` (vmapped)."""
+    steps = int(params.episode_steps)
+    return jax.vmap(lambda k, p: metrics(rollout(policy, k, p, steps), p))(keys, params)
+
+
+def evaluate(controllers: dict, platoon, key, num_platoons: int = 64) -> dict:
+    """Metrics of each multi-CAV policy of ``controllers`` on ``num_platoons`` platoons of
+    the training scenario and on each of :func:`case_studies` (one vmapped call each)."""
+    keys, params, cases = episodes(platoon, key, num_platoons)
+    B, out = num_platoons, {}
     for name, policy in controllers.items():
-        run = jax.jit(jax.vmap(lambda k, p, pol=policy: metrics(
-            rollout(pol, k, p, int(base.episode_steps)), p)))  # fmt: skip
+        run = jax.jit(lambda k, p, pol=policy: run_episodes(pol, k, p))
         m = jax.tree.map(np.asarray, run(keys, params))
         train = jax.tree.map(lambda x: x[:B], m)
         res = {"training scenario": {

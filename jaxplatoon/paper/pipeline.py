@@ -39,7 +39,7 @@ from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.controllers import as_policy
 from jaxplatoon.falsify import MIN_NORM_WINDOW_S
 from jaxplatoon.io import atomic_write_text, machine
-from jaxplatoon.paper import ablation, baselines, figures, in_sumo, robust
+from jaxplatoon.paper import ablation, baselines, figures, in_sumo, platoons, robust
 from jaxplatoon.paper.claims import TRAINED
 from jaxplatoon.paper.report import STAT_KEYS, write_report
 from jaxplatoon.ppo.config import PRESETS, TrainConfig
@@ -79,6 +79,8 @@ class ReproduceConfig:
     baselines: tuple = baselines.LEARNERS
     # "In SUMO" (jaxplatoon.paper.in_sumo; None skips it)
     sumo: in_sumo.Settings | None = in_sumo.Settings()
+    # "Several CAVs in longer platoons" (jaxplatoon.paper.platoons; None skips it)
+    platoons: platoons.Settings | None = platoons.Settings()
     # the worst case (jaxplatoon.falsify.min_norm): radii per round, rounds, episodes per ball
     falsify_radii: int = 8
     falsify_rounds: int = 2
@@ -118,6 +120,7 @@ SMOKE = ReproduceConfig(
         agreement=("S1_hdv1_brakes",),
         steps=120,
     ),  # fmt: skip
+    platoons=platoons.SMOKE,
     robust_settings=robust.Settings(
         radii=2, rounds=1, budget=2, guarantee_episodes=256, guarantee_batch=256
     ),
@@ -473,6 +476,14 @@ def _sumo_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     return doc
 
 
+def _platoons_stage(out: Path, rc: ReproduceConfig, report) -> dict:
+    """ "Several CAVs in longer platoons" (:func:`jaxplatoon.paper.platoons.run`)."""
+    train = _stage_trainer(out, rc, report)
+    doc = platoons.run(rc.train, rc.seeds, train, rc.platoons, report)
+    doc["machine"] = _machine()
+    return doc
+
+
 # The stages beside the paper's (skipped where their ReproduceConfig field is empty): per
 # name, the field, the stage and its figure. `reproduce --only NAME` runs one of them into
 # an earlier reproduction.
@@ -480,6 +491,7 @@ EXTRA_STAGES = {
     "robust": ("barriers", _robust_stage, figures.robust_figure),
     "baselines": ("baselines", _baselines_stage, figures.baselines_figure),
     "sumo": ("sumo", _sumo_stage, in_sumo.figure),
+    "platoons": ("platoons", _platoons_stage, platoons.figure),
 }
 
 

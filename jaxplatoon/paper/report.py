@@ -9,7 +9,7 @@ from pathlib import Path
 
 from jaxplatoon.analysis import fmt_ci
 from jaxplatoon.io import atomic_write_text, markdown_table
-from jaxplatoon.paper import ablation, baselines, in_sumo, robust
+from jaxplatoon.paper import ablation, baselines, in_sumo, platoons, robust
 from jaxplatoon.paper.claims import table
 
 # the episode statistics of the report's last table (jaxplatoon.rollout.metrics keys)
@@ -268,6 +268,7 @@ def write_report(metrics: dict, out) -> str:
         *robust_section(metrics),
         *baselines.section(metrics.get("baselines")),
         *in_sumo.section(metrics.get("sumo")),
+        *platoons.section(metrics.get("platoons")),
         "## Figures",
         "",
         *[f"- `{name}`" for name in metrics.get("figures", [])],

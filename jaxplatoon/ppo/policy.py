@@ -9,6 +9,7 @@ from typing import NamedTuple
 import jax
 
 from jaxplatoon import safety
+from jaxplatoon.config import require_one_cav
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.networks import Actor
 from jaxplatoon.ppo.train import components
@@ -47,6 +48,9 @@ def identifying_policy(runner, config: TrainConfig):
     ``policy(si_state, key, obs, state, env_params) -> (u, extras)``, ``si_state`` one
     platoon's (for per-platoon models, a slice of the runner's). ``policy.estimator`` is
     the config's :class:`jaxplatoon.si.Estimator`, to go on identifying online."""
+    require_one_cav(
+        config.platoon, "trained_policy (jaxplatoon.multi.evaluate has the multi-CAV one)"
+    )
     agent = jax.lax.stop_gradient(runner.agent)
     c = components(config)
 

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxplatoon import env, scenarios, si
+from jaxplatoon.config import require_one_cav
 from jaxplatoon.controllers import BUILTIN
 from jaxplatoon.rollout import Trajectory, metrics
 from jaxplatoon.sumo.world import SumoWorld
@@ -37,6 +38,7 @@ def scenario_names() -> tuple[str, ...]:
 
 def scenario_params(platoon, name: str) -> env.EnvParams:
     """The :class:`~jaxplatoon.env.EnvParams` of scenario ``name`` (:func:`scenario_names`)."""
+    require_one_cav(platoon, "the SUMO bridge")
     cases = scenarios.case_studies()
     key = ALIASES.get(name, name)
     params = env.make_params(platoon.replace(heterogeneous=False))

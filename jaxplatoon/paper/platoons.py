@@ -1,0 +1,199 @@
+"""Several CAVs in longer platoons: the paper's future work, as a study of the CAV share.
+
+A 10-vehicle platoon with 1, 2, 3 and 5 CAVs (10 % to 50 %, :data:`CAV_SETS`), each CAV
+with its own leader, followers, safety layer and identified drivers (:mod:`jaxplatoon.
+multi`); per CAV set the paper's safe RL with SI and PPO without a layer, trained on the
+reproduction's seeds and budget (one CAV: the paper's trainer on the longer platoon;
+several: one shared actor, IPPO), and the all-human platoon (every CAV driving by the
+car-following model). Each seed is scored on 64 episodes of the training scenario and on
+the case studies where any vehicle brakes ahead of a CAV or surges behind one
+(:func:`jaxplatoon.multi.evaluate.case_studies`): the return per CAV, collisions by
+responsibility, string stability head to tail and every CAV's barrier minimum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import numpy as np
+
+from jaxplatoon.analysis import fmt_ci
+from jaxplatoon.controllers import car_following
+from jaxplatoon.io import markdown_table
+from jaxplatoon.multi import evaluate as multi_eval
+from jaxplatoon.ppo.config import TrainConfig
+
+CAV_SETS = ((2,), (2, 6), (2, 5, 8), (1, 3, 5, 7, 9))
+LEARNERS = ("ppo", "safe_rl_si")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What the study runs: the platoon length, the CAV sets, the learners and how many
+    training-scenario episodes score each seed."""
+
+    n: int = 10
+    cav_sets: tuple = CAV_SETS
+    learners: tuple = LEARNERS
+    episodes: int = 64
+
+
+SMOKE = Settings(cav_sets=((2,), (2, 5)), learners=("safe_rl_si",), episodes=4)
+
+
+def label(cavs: tuple) -> str:
+    """``"2,5,8"``: a CAV set as the run folders and the tables name it."""
+    return ",".join(str(c) for c in cavs)
+
+
+def _policy(config: TrainConfig, member):
+    """The trained policy of one seed's runner: multi-agent, or the paper's for one CAV."""
+    if config.platoon.cavs:
+        return multi_eval.trained_policy(member, config)
+    from jaxplatoon.ppo.policy import trained_policy
+
+    return trained_policy(member, config)
+
+
+def score_seeds(config: TrainConfig | None, runner, platoon, seeds: int, episodes: int):
+    """Every seed of ``runner`` (a leading seed axis; None and ``config`` None: the
+    all-human platoon) on :func:`jaxplatoon.multi.evaluate.episodes`, one compiled
+    program: per-seed arrays of the return per CAV, the collision rates by kind and
+    string stability on the training scenario, and the case studies' collisions."""
+    keys, params, cases = multi_eval.episodes(platoon, jax.random.key(1234), episodes)
+
+    def one(member):
+        policy = car_following if config is None else _policy(config, member)
+        return multi_eval.run_episodes(policy, keys, params)
+
+    if runner is None:  # one program, the same for every seed
+        m = jax.tree.map(lambda x: np.broadcast_to(x, (seeds, *x.shape)), jax.jit(one)(None))
+    else:
+        m = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(runner))
+    train = jax.tree.map(lambda x: x[:, :episodes], m)
+    rates = {k: train[f"collision_{k}"].mean(axis=1).tolist() for k in multi_eval.KINDS}
+    return {
+        "return": train["return"].mean(axis=(1, 2)).tolist(),
+        "collision": train["collision"].mean(axis=1).tolist(),
+        **{f"{k}_rate": v for k, v in rates.items()},
+        "string_stability": train["string_stability"].mean(axis=1).tolist(),
+        "min_h_cav": train["min_h_cav"].min(axis=(1, 2)).tolist(),
+        "cases": {c: m["collision"][:, episodes + i].tolist() for i, c in enumerate(cases)},
+        "cases_cav_at_fault": sum(m["collision_cav_at_fault"][:, episodes:].sum(axis=1).tolist()),
+    }
+
+
+def run(base: TrainConfig, seeds: int, train, s: Settings, report) -> dict:
+    """Train (``train(config, run_name) -> (runner, metrics)``, reusing complete runs) and
+    score every learner of every CAV set, and the all-human platoon; returns
+    ``metrics["platoons"]``."""
+    rows = {}
+    for cavs in s.cav_sets:
+        platoon = base.platoon.replace(n=s.n, cavs=cavs)
+        share = f"{len(cavs)} of {s.n}"
+        report(f"[platoons] CAVs {label(cavs)} ({share}): all-human, {', '.join(s.learners)}")
+        row = {"all_human": score_seeds(None, None, platoon, seeds, s.episodes)}
+        for learner in s.learners:
+            cfg = base.replace(controller=learner, platoon=platoon)
+            runner, metrics = train(cfg, f"platoons/{learner}_cavs{label(cavs)}")
+            row[learner] = score_seeds(cfg, runner, platoon, seeds, s.episodes)
+            row[learner]["wall_s"] = metrics.get("wall_s")
+        rows[label(cavs)] = {"cavs": list(cavs), "n": s.n, "learners": row}
+    return {"rows": rows, "seeds": seeds, "episodes": s.episodes, "reading": reading(rows)}
+
+
+def reading(rows: dict) -> dict:
+    """Per CAV set and learner: collisions over the seeds' training episodes and cases,
+    the mean return, and whether it collides less than the all-human platoon."""
+    out = {}
+    for name, r in rows.items():
+        human = r["learners"]["all_human"]
+        out[name] = {
+            learner: {
+                "collision_rate": float(np.mean(x["collision"])),
+                "case_collisions": int(sum(sum(v) for v in x["cases"].values())),
+                "return": float(np.mean(x["return"])),
+                "fewer_collisions_than_all_human": float(np.mean(x["collision"]))
+                < float(np.mean(human["collision"])),
+            }
+            for learner, x in r["learners"].items()
+        }
+    return out
+
+
+def table(doc: dict) -> str:
+    """Per CAV set and controller: return per CAV, collision rate (CAV at fault, a CAV
+    rear-ended), string stability, the cases' collisions, min h_c; means ± 95 % over seeds."""
+    head = ["CAVs (share)", "controller", "return per CAV", "collision rate", "CAV at fault",
+            "CAV rear-ended", "string stability", "cases collide", "min h_c"]  # fmt: skip
+    body = []
+    for name, r in doc["rows"].items():
+        share = f"{name} ({len(r['cavs'])}/{r['n']})"
+        for learner, x in r["learners"].items():
+            cases = sum(sum(v) for v in x["cases"].values())
+            body.append([share, learner, fmt_ci(x["return"]), fmt_ci(x["collision"]),
+                         fmt_ci(x["cav_at_fault_rate"]), fmt_ci(x["cav_rear_ended_rate"]),
+                         fmt_ci(x["string_stability"]), f"{cases}",
+                         f"{min(x['min_h_cav']):.3f}"])  # fmt: skip
+    return markdown_table(head, body)
+
+
+def section(doc: dict | None) -> list[str]:
+    """The report's "Several CAVs in longer platoons" section (empty without it)."""
+    if doc is None:
+        return []
+    words = []
+    for name, r in doc["reading"].items():
+        for learner, x in r.items():
+            if learner != "all_human":
+                than = "fewer" if x["fewer_collisions_than_all_human"] else "no fewer"
+                words.append(
+                    f"- CAVs {name}: {learner} collides in {x['collision_rate']:.1%} of the "
+                    f"training episodes ({than} than the all-human platoon's "
+                    f"{r['all_human']['collision_rate']:.1%}) and in {x['case_collisions']} "
+                    "case episodes over the seeds."
+                )
+    ran = f" Run on {doc['machine']}." if "machine" in doc else ""
+    return [
+        "## Several CAVs in longer platoons",
+        "",
+        f"A {next(iter(doc['rows'].values()))['n']}-vehicle platoon with the CAVs at the "
+        "positions named (0 is the head), each CAV with its own leader, its followers up to "
+        "the next CAV, its own safety layer and its identified drivers (`jaxplatoon.multi`); "
+        "several CAVs share one actor (IPPO, each CAV's reward over its own sub-platoon). "
+        f"{doc['seeds']} seeds, the reproduction's budget; each seed scored on "
+        f"{doc['episodes']} episodes of the training scenario and one episode per case "
+        "(the head brakes, the HDV ahead of each CAV brakes, each CAV's first follower "
+        f"surges). All-human: every CAV drives by the car-following model.{ran}",
+        "",
+        table(doc),
+        "",
+        *words,
+        "",
+    ]
+
+
+def figure(doc: dict, path) -> None:
+    """Per controller, the return per CAV and the collision rate on the training scenario
+    against the number of CAVs (mean and 95 % interval over seeds)."""
+    from jaxplatoon.analysis import mean_ci
+    from jaxplatoon.figures import pyplot, save_figure
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    rows = list(doc["rows"].values())
+    x = [len(r["cavs"]) for r in rows]
+    for name in rows[0]["learners"]:
+        for ax, key in zip(axes, ("return", "collision"), strict=True):
+            m, h = zip(*(mean_ci(r["learners"][name][key]) for r in rows), strict=True)
+            ax.errorbar(x, m, yerr=np.nan_to_num(h), marker="o", capsize=3, label=name)
+    axes[0].set_ylabel("return per CAV (training scenario)")
+    axes[1].set_ylabel("share of episodes with a collision")
+    for ax in axes:
+        ax.set_xlabel(f"CAVs in a {rows[0]['n']}-vehicle platoon")
+        ax.set_xticks(x)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Several CAVs in longer platoons")
+    save_figure(fig, path)
+    plt.close(fig)
