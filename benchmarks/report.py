@@ -46,6 +46,7 @@ TABLES = (
     "si_mse",
     "compile_profile",
     "sumo_bridge",
+    "platoon_scale",
 )
 
 

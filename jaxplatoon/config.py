@@ -163,6 +163,12 @@ BARRIERS = ("paper", "robust")
 # paper's explicit Euler), or from those at t + 1 (semi-implicit Euler, SUMO's default
 # update; jaxplatoon.sumo).
 POSITION_UPDATES = ("explicit", "semi_implicit")
+# What a CAV whose leader is a CAV knows of it (jaxplatoon.multi.layer): nothing more than
+# of a human driver ("independent", the paper's decentralised layer, its acceleration
+# estimated as 0), or its command of this step, communicated ("cooperative": the CAVs
+# decide front to back, each reading the command of the CAV ahead as its leader's
+# acceleration in the feasibility row).
+COOPERATION = ("independent", "cooperative")
 
 
 @dataclass(frozen=True)
@@ -203,6 +209,7 @@ class PlatoonConfig:
     standstill_gap: float = field(default=2.0, metadata={"optional": True})
     position_update: str = field(default="explicit", metadata={"optional": True})
     cavs: tuple[int, ...] = field(default=(), metadata={"optional": True})
+    cooperation: str = field(default="independent", metadata={"optional": True})
 
     def __post_init__(self):
         _finite(self)
@@ -244,6 +251,7 @@ class PlatoonConfig:
             "position_update",
             f"one of {POSITION_UPDATES}",
         )
+        require(self.cooperation in COOPERATION, self, "cooperation", f"one of {COOPERATION}")
         require(self.b_lead > 0, self, "b_lead", "> 0 (m/s^2, the car ahead's braking bound)")
         require(self.standstill_gap > 0, self, "standstill_gap", "> 0 (m)")
         if self.barrier == "robust":

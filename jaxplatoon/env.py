@@ -69,6 +69,7 @@ class EnvParams:
     barrier: str = struct.field(pytree_node=False, default="paper")  # jaxplatoon.barriers
     position_update: str = struct.field(pytree_node=False, default="explicit")  # dynamics
     cavs: tuple = struct.field(pytree_node=False, default=())  # several CAVs: their indices
+    cooperation: str = struct.field(pytree_node=False, default="independent")  # multi.layer
 
 
 @struct.dataclass
@@ -138,6 +139,7 @@ def make_params(
         barrier=config.barrier,
         position_update=config.position_update,
         cavs=config.cavs,
+        cooperation=config.cooperation,
     )
 
 

@@ -235,3 +235,81 @@ def test_multi_agent_ppo_trains_through_the_cli_and_resumes_from_its_files(tmp_p
     models = jax.tree.leaves(runner.si_state)[0]
     assert models.shape[0] == len(si.positions(10, (2, 5, 8)))  # one per identified driver
     assert cli.main(args) == 0 and "is complete" in capsys.readouterr().out
+
+
+def test_cooperating_cavs_read_the_command_of_the_cav_ahead():
+    """CAVs 2, 3 and 6 of 8 (3 follows 2): cooperating, CAV 3's layer is the one-CAV
+    layer with its leader's acceleration the command CAV 2's layer just gave, where the
+    independent CAV 3 estimates it as 0; CAVs that follow no CAV decide alike."""
+    pc = jp.PlatoonConfig(n=8, cavs=(2, 3, 6), barrier="paper")
+    assert layer.leaders_are_cavs(env.make_params(pc)).tolist() == [False, True, False]
+    act = ACTIONS["exact"]
+    s, v, f, u = _random_states(jax.random.key(3), pc.n, 32)
+    f = f.at[:, 2].set(0.0)  # what the estimators give a CAV (not a driver they identify)
+    out = {}
+    for mode in ("independent", "cooperative"):
+        p = env.make_params(pc.replace(cooperation=mode))
+        theta = layer.initial_theta(p)
+
+        def both(s, v, f, u, p=p, theta=theta):
+            st = jp.EnvState(s=s, v=v, t=jnp.int32(0))
+            return layer.cav_actions(act, theta, u, st, f, p)[0]
+
+        out[mode] = np.asarray(jax.jit(jax.vmap(both))(s, v, f, u))
+    ind, coop = out["independent"], out["cooperative"]
+    np.testing.assert_array_equal(ind[:, [0, 2]], coop[:, [0, 2]])
+    p = env.make_params(pc)
+    theta = layer.initial_theta(p)
+    alone = env.make_params(pc.replace(n=4, cavs=(), cav=1))  # vehicles 2 .. 5 (CAV 3's)
+    th = theta.replace(raw_followers=theta.raw_followers[:2])
+
+    def cav3(s, v, f, u, lead):
+        return act(th, u, jp.EnvState(s=s, v=v, t=jnp.int32(0)), f.at[0].set(lead), alone)[0]
+
+    run = jax.jit(jax.vmap(cav3))
+    sl = slice(2, 6)
+    np.testing.assert_allclose(coop[:, 1], run(s[:, sl], v[:, sl], f[:, sl], u[:, 1], coop[:, 0]),
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(ind[:, 1], run(s[:, sl], v[:, sl], f[:, sl], u[:, 1], 0 * u[:, 1]),
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    assert np.any(ind[:, 1] != coop[:, 1])  # the feasibility row reads it
+
+
+def test_one_cav_analyses_refuse_a_platoon_of_several_in_one_line():
+    from jaxplatoon.evaluation import evaluate_controllers
+    from jaxplatoon.falsify.search import problem
+    from jaxplatoon.gym_env import PlatoonEnv
+
+    p = env.make_params(TEN)
+    for call in (
+        lambda: evaluate_controllers({}, TEN, jax.random.key(0)),
+        lambda: problem("car_following", p, TEN),
+        lambda: PlatoonEnv(p),
+    ):
+        with pytest.raises(ValueError, match=r"one CAV|\(2, 5, 8\)") as err:
+            call()
+        assert "\n" not in str(err.value)
+
+
+def test_mappo_with_the_platoon_reward_trains_and_one_cav_scores_as_its_view():
+    """A centralised critic (the platoon's observation and the CAV's one-hot) and the
+    platoon-wide reward: one update is finite and its critic reads (2n - 1 + k) inputs;
+    the multi-CAV metrics of a one-CAV platoon are the paper's rollout metrics."""
+    from jaxplatoon.multi import evaluate as multi_eval
+    from jaxplatoon.ppo import TrainConfig, make_trainer
+    from jaxplatoon.rollout import metrics, rollout
+
+    pc = jp.PlatoonConfig(n=7, cavs=(2, 4))
+    cfg = TrainConfig(num_envs=2, num_steps=8, total_timesteps=16, update_epochs=1,
+                      num_minibatches=1, qp_method="exact", critic="mappo",
+                      cav_reward="platoon", platoon=pc)  # fmt: skip
+    init, update = make_trainer(cfg)
+    runner, m = jax.jit(update)(init(jax.random.key(0)))
+    assert all(np.isfinite(float(x)) for x in jax.tree.leaves(m))
+    assert runner.agent["critic"]["params"]["Dense_0"]["kernel"].shape[0] == 2 * 7 - 1 + 2
+    p = env.scenario_params(env.make_params(jp.PlatoonConfig()), jp.brake_ahead(0, 4.0))
+    traj = rollout(car_following, jax.random.key(0), p, 120)
+    mine, paper = multi_eval.metrics(traj, p), metrics(traj, p)
+    assert float(mine["min_h_cav"][0]) == float(paper["min_h_cav"])
+    assert float(mine["string_stability"]) == pytest.approx(float(paper["string_stability"]))
+    assert float(mine["return"][0]) == pytest.approx(float(paper["return"]), rel=1e-6)
