@@ -313,3 +313,17 @@ def test_mappo_with_the_platoon_reward_trains_and_one_cav_scores_as_its_view():
     assert float(mine["min_h_cav"][0]) == float(paper["min_h_cav"])
     assert float(mine["string_stability"]) == pytest.approx(float(paper["string_stability"]))
     assert float(mine["return"][0]) == pytest.approx(float(paper["return"]), rel=1e-6)
+
+
+def test_safety_regions_take_a_multi_cav_policy():
+    """The safety region of a surge behind CAV 5 (HDV 6), with every CAV driving by the
+    car-following model: without the disturbance (magnitude 0) no gap closes in any cell,
+    and the map has whose gaps closed per magnitude, duration and vehicle."""
+    from jaxplatoon import analysis, scenarios
+
+    p = env.scenario_params(env.make_params(TEN), scenarios.no_disturbance())
+    region = analysis.safety_region(car_following, p, jax.random.key(0), vehicle=6, sign=1.0,
+                                    magnitudes=(0.0, 3.0), durations=(0.0, 8.0), steps=120,
+                                    by_vehicle=True)  # fmt: skip
+    assert region.shape == (2, 2, TEN.n)
+    assert not bool(np.any(np.asarray(region)[0]))
