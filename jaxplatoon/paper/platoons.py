@@ -39,7 +39,7 @@ class Settings:
     episodes: int = 64
 
 
-SMOKE = Settings(cav_sets=((2,), (2, 5)), learners=("safe_rl_si",), episodes=4)
+SMOKE = Settings(cav_sets=((2, 5),), learners=("safe_rl_si",), episodes=4)
 
 
 def label(cavs: tuple) -> str:

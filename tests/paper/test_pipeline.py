@@ -272,3 +272,23 @@ def test_sumo_stage_is_in_the_smoke_reproduction(smoke):
     assert all(set(e) == {"ours", "idm"} and e["idm"]["steps"] == 120 for e in eps.values())
     assert set(doc["reading"]["car_following"]["collisions"]) == {"ours", "idm"}
     assert "car-following" in text and "collisions in ours" in text
+
+
+@IN_SMOKE_GROUP
+@SMOKE_LIMIT
+def test_platoons_stage_is_in_the_smoke_reproduction(smoke):
+    """ "Several CAVs in longer platoons" at the smoke budget: the trained CAVs and the
+    all-human platoon scored per seed, the section with its table and its figure."""
+    out, rc, metrics, _ = smoke
+    doc, text = metrics["platoons"], (out / "REPORT.md").read_text()
+    assert (
+        "## Several CAVs in longer platoons" in text
+        and "figures/platoons.png" in metrics["figures"]
+    )
+    assert (out / "figures" / "platoons.png").read_bytes()[:4] == b"\x89PNG"
+    row = doc["rows"]["2,5"]
+    assert row["cavs"] == [2, 5] and set(row["learners"]) == {"all_human", "safe_rl_si"}
+    scored = row["learners"]["safe_rl_si"]
+    assert len(scored["return"]) == len(scored["collision"]) == rc.seeds
+    assert "HDV 4 brakes ahead of CAV 5" in scored["cases"]
+    assert (out / "runs" / "platoons" / "safe_rl_si_cavs2,5" / "status.json").exists()
