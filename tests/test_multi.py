@@ -327,3 +327,18 @@ def test_safety_regions_take_a_multi_cav_policy():
                                     by_vehicle=True)  # fmt: skip
     assert region.shape == (2, 2, TEN.n)
     assert not bool(np.any(np.asarray(region)[0]))
+
+
+def test_the_multi_cav_guarantee_holds_for_the_robust_barrier_and_catches_the_papers():
+    """512 adversarial episodes (every driver's acceleration random with braking within
+    b_lead, every CAV's command random): no CAV that starts in its robust safe set leaves
+    it or has its gap close, braking is always feasible; the paper barrier's layer, on
+    the same episodes and the same h_r, leaves it: the check can fail."""
+    from jaxplatoon.multi.guarantee import guarantee
+
+    robust = guarantee(TEN, jax.random.key(0), episodes=512, batch=512, steps=60)
+    assert robust["cavs_inside"] > 512  # most CAVs start inside
+    assert robust["left_safe_set"] == robust["cav_at_fault_inside"] == robust["infeasible"] == 0
+    paper = guarantee(TEN.replace(barrier="paper"), jax.random.key(0), episodes=512, batch=512,
+                      steps=60)  # fmt: skip
+    assert paper["cavs_inside"] == robust["cavs_inside"] and paper["left_safe_set"] > 0
