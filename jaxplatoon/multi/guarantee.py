@@ -7,8 +7,8 @@ RL command is a random piecewise-constant profile in [a_min, a_max], passed thro
 own robust layer (:func:`jaxplatoon.multi.layer.cav_actions`, the IPM, no estimate of
 its leader: F_hat = 0). The drivers' own collisions do not end an episode. The claim
 checked: a CAV that starts inside its safe set (h_r >= 0) stays inside (h_r >= -TOL at
-every step) and its own gap never closes, and braking is always feasible. A CAV ahead is a leader too: it brakes at most at a_min,
-within b_lead when b_lead >= -a_min.
+every step) and its own gap never closes, and braking is always feasible. A CAV ahead
+is a leader too: it brakes at most at a_min, within b_lead when b_lead >= -a_min.
 """
 
 from __future__ import annotations
