@@ -55,6 +55,7 @@ CONFIG_OPTIONS = {
     "pid_gains": "ppo_lagrangian: K_p K_i K_d of the PID rule",
     "critic": "several CAVs: ippo (each CAV's critic of its own observation, the default) "
     "or mappo (a centralised critic of the whole platoon)",
+    "pooled_si": "one SI model shared by every identified driver instead of one each",
     "cav_reward": "several CAVs: own (each CAV's reward over its own sub-platoon, the "
     "default) or platoon (the CAVs' mean, shared)",
 }
@@ -90,7 +91,9 @@ def _add_field(parser, name: str, help: str) -> None:
     """``--<name>`` for the TrainConfig field ``name`` (default None: the preset's)."""
     default = getattr(TrainConfig(), name)
     kw = {"help": help, "dest": name}
-    if isinstance(default, tuple):
+    if isinstance(default, bool):  # --name / --no-name; unset keeps the preset's
+        kw.update(action=argparse.BooleanOptionalAction, default=None)
+    elif isinstance(default, tuple):
         kw.update(type=type(default[0]), nargs=len(default))
     else:
         kw["type"] = type(default)

@@ -342,3 +342,29 @@ def test_the_multi_cav_guarantee_holds_for_the_robust_barrier_and_catches_the_pa
     paper = guarantee(TEN.replace(barrier="paper"), jax.random.key(0), episodes=512, batch=512,
                       steps=60)  # fmt: skip
     assert paper["cavs_inside"] == robust["cavs_inside"] and paper["left_safe_set"] > 0
+
+
+def test_pooled_identification_is_one_model_trained_on_every_drivers_transitions():
+    """``pooled=True`` (``TrainConfig.pooled_si``): one RLS model for the six drivers CAVs
+    2, 5 and 8 read, equal to one RLS update on all their transitions at once, and its
+    estimate of each driver is that model at the driver's own features."""
+    from jaxplatoon.si import rls
+
+    est = si.make("rls", TEN, pooled=True)
+    state = est.init(jax.random.key(0), 4)
+    x = jax.random.normal(jax.random.key(1), (4, 6, 3))
+    y = jax.random.normal(jax.random.key(2), (4, 6))
+    mask = jnp.array([True, True, False, True])
+    got, _ = jax.jit(est.observe)(jax.random.key(3), state, x, y, mask)
+    want = rls.update(rls.init(), x.reshape(-1, 3), y.reshape(-1), mask=jnp.repeat(mask, 6))
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a[0], b, rtol=1e-5, atol=1e-6)
+    p = env.make_params(TEN)
+    s, v, _, _ = _random_states(jax.random.key(4), TEN.n, 1)
+    st = jp.EnvState(s=s[0], v=v[0], t=jnp.int32(0))
+    f_hat = est.predict(got, st, p)
+    pos = np.asarray(si.positions(TEN.n, TEN.cavs))
+    feats = si.features(st.s, st.v, TEN.n, TEN.cavs, p.s_star, p.v_star)
+    model = jax.tree.map(lambda a: a[0], got)
+    np.testing.assert_allclose(f_hat[pos], rls.predict(model, feats), rtol=1e-6)
+    assert np.all(np.asarray(f_hat)[np.setdiff1d(np.arange(TEN.n), pos)] == 0)

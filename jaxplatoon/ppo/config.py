@@ -116,6 +116,9 @@ class TrainConfig:
     # sub-platoon; "platoon": the mean over the CAVs, the same for each)
     critic: str = field(default="ippo", metadata={"optional": True})
     cav_reward: str = field(default="own", metadata={"optional": True})
+    # one SI model shared by every identified driver (learned and RLS estimators) instead
+    # of one per driver: the drivers' parameters shared, every driver's transitions in it
+    pooled_si: bool = field(default=False, metadata={"optional": True})
 
     def __post_init__(self):
         def need(ok, name, allowed):
@@ -173,12 +176,13 @@ class TrainConfig:
         need(self.coupling in COUPLINGS, "coupling", f"one of {tuple(COUPLINGS)}")
         need(self.correction_weight >= 0, "correction_weight", ">= 0")
         shared_learned = self.estimator_kind == "learned" and not self.platoon.heterogeneous
+        per_step = self.num_envs * (self.identified_drivers if self.pooled_si else 1)
         need(
-            not shared_learned or self.num_envs <= self.learned_si.buffer,
+            not shared_learned or per_step <= self.learned_si.buffer,
             "num_envs",
             f"<= learned_si.buffer = {self.learned_si.buffer} with shared learned SI (each "
-            "step adds one transition per platoon to the models' replay buffers; raise "
-            "learned_si.buffer for more platoons)",
+            "step adds one transition per platoon to the models' replay buffers, one per "
+            "identified driver with pooled_si; raise learned_si.buffer for more platoons)",
         )
         need(self.qp_method in FILTER_METHODS, "qp_method", f"one of {FILTER_METHODS}")
         need(self.estimator in ("", *ESTIMATORS), "estimator", f"'' or one of {ESTIMATORS}")
@@ -206,6 +210,13 @@ class TrainConfig:
     @property
     def batch_size(self) -> int:
         return self.num_envs * self.num_steps
+
+    @property
+    def identified_drivers(self) -> int:
+        """How many HDVs the estimator identifies (:func:`jaxplatoon.si.positions`)."""
+        from jaxplatoon.si import positions
+
+        return len(positions(self.platoon.n, self.platoon.cavs or self.platoon.cav))
 
     @property
     def estimator_kind(self) -> str:

@@ -247,6 +247,7 @@ def components(config: TrainConfig, si_sharding=None) -> Components:
         per_platoon=pc.heterogeneous,
         learned_cfg=config.learned_si,
         nominal_alphas=config.nominal_alphas,
+        pooled=config.pooled_si,
     )
     return Components(
         config,

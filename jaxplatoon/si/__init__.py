@@ -43,6 +43,7 @@ class Options(NamedTuple):
     learned_cfg: LearnedSIConfig
     rls_cfg: RLSConfig
     nominal_alphas: tuple
+    pooled: bool = False  # one model shared by every identified driver (learned, rls)
 
 
 # per kind: ``maker(n, cav, s_star, v_star, options, per_platoon) -> Estimator``
@@ -51,8 +52,10 @@ MAKERS = {
     "nominal": lambda n, cav, s, v, o, per: nominal.make(
         n, cav, s, v, tuple(o.nominal_alphas), per
     ),
-    "rls": lambda n, cav, s, v, o, per: rls.make(n, cav, s, v, o.rls_cfg, per),
-    "learned": lambda n, cav, s, v, o, per: learned.make(n, cav, s, v, o.learned_cfg, per),
+    "rls": lambda n, cav, s, v, o, per: rls.make(n, cav, s, v, o.rls_cfg, per, o.pooled),
+    "learned": lambda n, cav, s, v, o, per: learned.make(
+        n, cav, s, v, o.learned_cfg, per, o.pooled
+    ),
 }
 ESTIMATORS = tuple(MAKERS)
 
@@ -65,6 +68,7 @@ def make(
     learned_cfg: LearnedSIConfig = LearnedSIConfig(),
     rls_cfg: RLSConfig = RLSConfig(),
     nominal_alphas: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    pooled: bool = False,
 ) -> Estimator:
     """The estimator ``kind`` for ``platoon`` (its n, cav, s* and v* are bound in).
 
@@ -72,10 +76,12 @@ def make(
       kind: one of :data:`ESTIMATORS` (the keys of :data:`MAKERS`).
       per_platoon: one model per platoon (heterogeneous drivers) instead of shared ones.
       learned_cfg, rls_cfg, nominal_alphas: the configuration of that kind.
+      pooled: one model shared by every identified driver instead of one each (the
+        learned and RLS kinds).
     """
     if kind not in MAKERS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")
-    options = Options(learned_cfg, rls_cfg, nominal_alphas)
+    options = Options(learned_cfg, rls_cfg, nominal_alphas, pooled)
     pc = platoon
     cav = pc.cavs or pc.cav  # several CAVs: the drivers every one of them reads
     return MAKERS[kind](pc.n, cav, pc.s_star, pc.v_star, options, per_platoon)

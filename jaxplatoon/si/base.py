@@ -85,23 +85,32 @@ def stacked_init(init_one: Callable, n_pos: int, per_platoon: bool) -> Callable:
     return init
 
 
-def platoon_observe(update_one: Callable, per_platoon: bool) -> Callable:
+def platoon_observe(update_one: Callable, per_platoon: bool, pooled: bool = False) -> Callable:
     """``observe(key, state, x, y, mask)`` from ``update_one(key, model, x (k, 3), y (k,),
     mask (k,)) -> (model, loss)`` for one position's model and k transitions.
 
     Shared models see all B platoons' transitions of a step at once; per-platoon models
-    each see their own one. The loss is averaged over platoons, (n_pos,).
+    each see their own one. The loss is averaged over platoons, (n_pos,). ``pooled``: one
+    model for every position, which sees every position's transitions (loss (1,)).
     """
 
     def over_positions(key, models, x, y, mask):  # x (n_pos, k, 3), y (n_pos, k), mask (k,)
         keys = jax.random.split(key, x.shape[0])
         return jax.vmap(update_one, in_axes=(0, 0, 0, 0, None))(keys, models, x, y, mask)
 
+    def pool(x, y, mask):  # (B, n_pos, ...) -> one position of B * n_pos transitions
+        n_pos = x.shape[1]
+        return x.reshape(1, -1, 3), y.reshape(1, -1), jnp.repeat(mask, n_pos)
+
     def observe(key, state, x, y, mask):
         if not per_platoon:
+            if pooled:
+                return over_positions(key, state, *pool(x, y, mask))
             return over_positions(key, state, jnp.swapaxes(x, 0, 1), jnp.swapaxes(y, 0, 1), mask)
 
         def one(k, models, xi, yi, mi):
+            if pooled:
+                return over_positions(k, models, *pool(xi[None], yi[None], mi[None]))
             return over_positions(k, models, xi[:, None], yi[:, None], mi[None])
 
         models, loss = jax.vmap(one)(jax.random.split(key, x.shape[0]), state, x, y, mask)
@@ -137,8 +146,11 @@ def model_estimator(
     s_star,
     v_star,
     per_platoon: bool,
+    pooled: bool = False,
 ) -> Estimator:
-    """An estimator with one identified model per position (and per platoon).
+    """An estimator with one identified model per position (and per platoon), or with
+    ``pooled`` one model shared by every position (a stack of one: the drivers' parameters
+    shared, every driver's transitions training it).
 
     Args:
       init_one: ``key -> model``; update_one: ``(key, model, x (k, 3), y (k,), mask (k,))
@@ -149,11 +161,13 @@ def model_estimator(
     def predict(state, env_state, params):
         del params
         x = features(env_state.s, env_state.v, n, cav, s_star, v_star)
+        if pooled:
+            return scatter(predict_one(jax.tree.map(lambda a: a[0], state), x), n, cav)
         return scatter(jax.vmap(predict_one)(state, x), n, cav)
 
     return Estimator(
-        init=stacked_init(init_one, n_pos, per_platoon),
-        observe=platoon_observe(update_one, per_platoon),
+        init=stacked_init(init_one, 1 if pooled else n_pos, per_platoon),
+        observe=platoon_observe(update_one, per_platoon, pooled),
         predict=predict,
         platoon_axis=0 if per_platoon else None,
     )

@@ -158,6 +158,7 @@ def make(
     v_star: float,
     cfg: LearnedSIConfig = LearnedSIConfig(),
     per_platoon: bool = False,
+    pooled: bool = False,
 ) -> Estimator:
     """The learned :class:`~jaxplatoon.si.base.Estimator`: one physics-plus-MLP model per HDV
     position the safety layer reads (and per platoon with ``per_platoon``), each trained by
@@ -170,5 +171,13 @@ def make(
         return predict(model.weights, x, cfg, s_star, v_star)
 
     return model_estimator(
-        lambda key: init(key, cfg), update_one, predict_one, n, cav, s_star, v_star, per_platoon
+        lambda key: init(key, cfg),
+        update_one,
+        predict_one,
+        n,
+        cav,
+        s_star,
+        v_star,
+        per_platoon,
+        pooled,
     )

@@ -105,7 +105,13 @@ def update(state: RLSState, x, y, cfg: RLSConfig = RLSConfig(), mask=None) -> RL
 
 
 def make(
-    n: int, cav: int, s_star: float, v_star: float, cfg: RLSConfig = RLSConfig(), per_platoon=False
+    n: int,
+    cav: int,
+    s_star: float,
+    v_star: float,
+    cfg: RLSConfig = RLSConfig(),
+    per_platoon=False,
+    pooled=False,
 ) -> Estimator:
     """The RLS :class:`~jaxplatoon.si.base.Estimator`: one model per HDV position the safety
     layer reads (and per platoon with ``per_platoon``)."""
@@ -115,5 +121,5 @@ def make(
         return update(model, x, y, cfg, mask), jnp.zeros((), x.dtype)
 
     return model_estimator(
-        lambda key: init(cfg), update_one, predict, n, cav, s_star, v_star, per_platoon
+        lambda key: init(cfg), update_one, predict, n, cav, s_star, v_star, per_platoon, pooled
     )
