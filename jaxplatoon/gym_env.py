@@ -13,7 +13,10 @@
 
 The dynamics, reward and termination are :mod:`jaxplatoon.env`'s (``step_env`` for the
 single environment, where Gymnasium resets; ``step`` with auto-reset for the vector one).
-Observations are float32 NumPy arrays, the action the CAV's acceleration in m/s^2.
+Observations are float32 NumPy arrays, the action the CAV's acceleration in m/s^2. With
+several CAVs (``PlatoonConfig.cavs``) the action holds one acceleration per CAV, (k,),
+the reward is the CAVs' mean and ``info["cav_rewards"]`` each CAV's own (a centralised,
+single-agent view of the platoon; :mod:`jaxplatoon.multi` trains the CAVs as agents).
 
 Example:
   >>> from jaxplatoon.gym_env import PlatoonEnv
@@ -25,6 +28,8 @@ Example:
 """
 
 from __future__ import annotations
+
+from functools import partial
 
 import gymnasium as gym
 import jax
@@ -45,7 +50,25 @@ def _spaces(params: platoon_env.EnvParams):
     n = params.n
     obs = spaces.Box(-np.inf, np.inf, (2 * n - 1,), np.float32)
     lo, hi = float(np.min(params.a_min)), float(np.max(params.a_max))
-    return obs, spaces.Box(lo, hi, (1,), np.float32)
+    return obs, spaces.Box(lo, hi, (_cavs(params),), np.float32)
+
+
+def _cavs(params) -> int:
+    """How many CAVs the params' platoon has (the action's size)."""
+    return len(params.cavs) or 1
+
+
+def _command(u: np.ndarray, params):
+    """One platoon's validated action (k,) as the environment takes it."""
+    return jnp.asarray(u) if params.cavs else jnp.float32(u[0])
+
+
+def _reward(reward, info: dict, params):
+    """The scalar reward (the CAVs' mean with several) and ``info["cav_rewards"]``."""
+    if not params.cavs:
+        return reward
+    info["cav_rewards"] = np.asarray(reward, np.float32)
+    return np.mean(np.asarray(reward), axis=-1)
 
 
 def _seed_key(rng: np.random.Generator) -> jax.Array:
@@ -91,10 +114,6 @@ class PlatoonEnv(gym.Env):
 
     def __init__(self, params: platoon_env.EnvParams | None = None, render_mode=None):
         self.params = platoon_env.make_params() if params is None else params
-        if self.params.cavs:
-            raise ValueError(
-                f"{type(self).__name__} drives one CAV; these params have {self.params.cavs}"
-            )
         if np.ndim(self.params.dt) != 0:
             raise ValueError("PlatoonEnv takes one platoon's EnvParams (no batch axis)")
         if render_mode not in (None, *self.metadata["render_modes"]):
@@ -115,17 +134,21 @@ class PlatoonEnv(gym.Env):
     def step(self, action):
         if self.state is None:
             raise RuntimeError("PlatoonEnv.step called before reset()")
-        u = validated_actions(action, 1, "PlatoonEnv.step")
+        u = validated_actions(action, _cavs(self.params), "PlatoonEnv.step")
         self._key, k = jax.random.split(self._key)
         obs, self.state, reward, term, trunc, info = _step(
-            k, self.state, jnp.float32(u[0]), self.params
+            k, self.state, _command(u, self.params), self.params
         )
-        self._last_u = float(info["u"])
-        return np.asarray(obs, np.float32), float(reward), bool(term), bool(trunc), _info(info)
+        info = _info(info)
+        reward = _reward(reward, info, self.params)
+        self._last_u = info["u"]
+        return np.asarray(obs, np.float32), float(reward), bool(term), bool(trunc), info
 
     def render(self):
         if self.render_mode != "rgb_array" or self.state is None:
             return None
+        if self.params.cavs:
+            raise NotImplementedError("render() draws a platoon of one CAV")
         from jaxplatoon.animation import frame_image
         from jaxplatoon.barriers import barrier_values
 
@@ -156,10 +179,6 @@ class PlatoonVectorEnv(VectorEnv):
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
         self.params = platoon_env.make_params() if params is None else params
-        if self.params.cavs:
-            raise ValueError(
-                f"{type(self).__name__} drives one CAV; these params have {self.params.cavs}"
-            )
         p_axis = 0 if batched_params else None
         if batched_params and np.shape(self.params.dt) != (self.num_envs,):
             raise ValueError(
@@ -185,12 +204,22 @@ class PlatoonVectorEnv(VectorEnv):
     def step(self, actions):
         if self.state is None:
             raise RuntimeError("PlatoonVectorEnv.step called before reset()")
-        u = validated_actions(actions, self.num_envs, "PlatoonVectorEnv.step")
+        k_cav = _cavs(self.params)
+        if k_cav == 1:
+            u = validated_actions(actions, self.num_envs, "PlatoonVectorEnv.step")
+        else:  # one row of k accelerations per platoon
+            arr, want = np.asarray(actions), (self.num_envs, k_cav)
+            if arr.shape != want:
+                raise ValueError(f"PlatoonVectorEnv.step: the actions must be one per platoon "
+                                 f"and CAV, shape {want}, got shape {arr.shape}")  # fmt: skip
+            u = validated_actions(arr.reshape(-1), arr.size, "PlatoonVectorEnv.step")
+            u = u.reshape(want)
         self._key, k = jax.random.split(self._key)
         obs, self.state, reward, term, trunc, info = self._vstep(
             jax.random.split(k, self.num_envs), self.state, jnp.asarray(u), self.params
         )
         info = _info(info)
+        reward = _reward(reward, info, self.params)
         term, trunc = np.asarray(term), np.asarray(trunc)
         info["final_obs"] = info["final_obs"].astype(np.float32)
         info["_final_obs"] = term | trunc
@@ -217,8 +246,13 @@ class SafetyFilter(gym.ActionWrapper):
         if not isinstance(base, PlatoonEnv):
             raise TypeError(f"SafetyFilter wraps a PlatoonEnv, got {type(base).__name__}")
         p = base.params
-        self.theta_cbf = safety.initial_theta(p) if theta_cbf is None else theta_cbf
         act = safety.make_safe_action(method)
+        if p.cavs:  # every CAV's own layer (jaxplatoon.multi.layer)
+            from jaxplatoon.multi import layer
+
+            act = partial(layer.cav_actions, act)
+        initial = layer.initial_theta(p) if p.cavs else safety.initial_theta(p)
+        self.theta_cbf = initial if theta_cbf is None else theta_cbf
 
         def filt(theta, u, state, params):
             f_hat = platoon_env.true_accelerations(state, params)
@@ -231,6 +265,8 @@ class SafetyFilter(gym.ActionWrapper):
         base = self.env.unwrapped
         if base.state is None:
             raise RuntimeError("SafetyFilter.step called before reset()")
-        u_rl = jnp.float32(validated_actions(action, 1, "SafetyFilter.step")[0])
-        u, self.last_info = self._filter(self.theta_cbf, u_rl, base.state, base.params)
-        return np.asarray([u], np.float32)
+        u_rl = validated_actions(action, _cavs(base.params), "SafetyFilter.step")
+        u, self.last_info = self._filter(
+            self.theta_cbf, _command(u_rl, base.params), base.state, base.params
+        )
+        return np.asarray(u, np.float32).reshape(_cavs(base.params))

@@ -276,15 +276,15 @@ def test_cooperating_cavs_read_the_command_of_the_cav_ahead():
 
 
 def test_one_cav_analyses_refuse_a_platoon_of_several_in_one_line():
+    from jaxplatoon.animation import animate_controllers
     from jaxplatoon.evaluation import evaluate_controllers
     from jaxplatoon.falsify.search import problem
-    from jaxplatoon.gym_env import PlatoonEnv
 
     p = env.make_params(TEN)
     for call in (
         lambda: evaluate_controllers({}, TEN, jax.random.key(0)),
         lambda: problem("car_following", p, TEN),
-        lambda: PlatoonEnv(p),
+        lambda: animate_controllers({}, "/nonexistent.gif", platoon=TEN),
     ):
         with pytest.raises(ValueError, match=r"one CAV|\(2, 5, 8\)") as err:
             call()
@@ -368,3 +368,40 @@ def test_pooled_identification_is_one_model_trained_on_every_drivers_transitions
     model = jax.tree.map(lambda a: a[0], got)
     np.testing.assert_allclose(f_hat[pos], rls.predict(model, feats), rtol=1e-6)
     assert np.all(np.asarray(f_hat)[np.setdiff1d(np.arange(TEN.n), pos)] == 0)
+
+
+def test_the_gymnasium_adapters_take_one_action_per_cav():
+    """A 10-vehicle platoon with three CAVs as a Gymnasium environment: it passes the
+    checker, its action is (3,), its reward the CAVs' mean of ``env.step_env``'s own, the
+    vector environment takes (B, 3) and refuses another shape in one line, and the
+    safety filter is every CAV's own layer."""
+    pytest.importorskip("gymnasium")
+    from gymnasium.utils.env_checker import check_env
+
+    from jaxplatoon.gym_env import PlatoonEnv, PlatoonVectorEnv, SafetyFilter
+
+    p = env.make_params(TEN)
+    check_env(PlatoonEnv(p), skip_render_check=True)
+    single = PlatoonEnv(p)
+    single.reset(seed=0)
+    start, key = single.state, jax.random.split(single._key)[1]  # noqa: SLF001
+    u = np.array([1.0, -2.0, 0.5], np.float32)
+    _, reward, _, _, info = single.step(u)
+    _, _, want, _, _, _ = env.step_env(key, start, jnp.asarray(u), p)
+    assert single.action_space.shape == (3,) and info["cav_rewards"].shape == (3,)
+    np.testing.assert_allclose(info["cav_rewards"], want, rtol=1e-6)
+    assert reward == pytest.approx(float(np.mean(want)), rel=1e-6)
+    vec = PlatoonVectorEnv(4, p)
+    vec.reset(seed=0)
+    _, rewards, _, _, info = vec.step(np.zeros((4, 3), np.float32))
+    assert rewards.shape == (4,) and info["cav_rewards"].shape == (4, 3)
+    with pytest.raises(ValueError, match=r"shape \(4, 3\)"):
+        vec.step(np.zeros(4, np.float32))
+    shielded = SafetyFilter(PlatoonEnv(p), method="exact")
+    shielded.reset(seed=0)
+    state = shielded.unwrapped.state
+    shielded.step(np.array([9.0, 9.0, -9.0], np.float32))
+    u_rl, theta = jnp.array([9.0, 9.0, -9.0]), layer.initial_theta(p)
+    f_hat = env.true_accelerations(state, p)
+    want, _ = layer.cav_actions(ACTIONS["exact"], theta, u_rl, state, f_hat, p)
+    np.testing.assert_allclose(shielded.unwrapped._last_u, want, rtol=1e-6)  # noqa: SLF001
