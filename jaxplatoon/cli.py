@@ -3,8 +3,8 @@ sumo|reproduce ...``.
 
 The subcommands are the rows of :data:`COMMANDS` (each its options and its handler); the
 training options are generated from :class:`~jaxplatoon.ppo.config.TrainConfig`'s fields
-(:data:`CONFIG_OPTIONS`: ``--num-envs`` sets ``num_envs``, its type and choices from the
-field). Bad options give a one-line message on stderr and exit code 2. The process
+(:mod:`jaxplatoon.cli_options`: ``--num-envs`` sets ``num_envs``, its type and choices
+from the field). Bad options give a one-line message on stderr and exit code 2. The process
 infrastructure (watchdog, compilation cache, ``jax.distributed``) is
 :mod:`jaxplatoon.process`.
 """
@@ -19,57 +19,17 @@ from pathlib import Path
 from typing import NamedTuple
 
 from jaxplatoon import process
-from jaxplatoon.config import BARRIERS, REWARD_PRESETS
-from jaxplatoon.controllers import BUILTIN, LEARNING_CONTROLLERS, SHIELDS
-from jaxplatoon.ppo.config import CAV_REWARDS, COUPLINGS, CRITICS, MULTIPLIERS, PRESETS, TrainConfig
-from jaxplatoon.safety import FILTER_METHODS
-from jaxplatoon.si import ESTIMATORS
+from jaxplatoon.cli_options import (
+    CONFIG_OPTIONS,
+    add_barrier_options,
+    add_config_options,
+    add_field,
+    with_barrier,
+)
+from jaxplatoon.cli_options import train_config as _config
+from jaxplatoon.controllers import BUILTIN, SHIELDS
+from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.trained import add_trained_options, from_args, load_trained
-
-# The TrainConfig fields train and sweep set (the flag is the field's name with dashes),
-# with their help; the type comes from the field's default, the choices from CHOICES.
-CONFIG_OPTIONS = {
-    "controller": "what to train (default: safe_rl_si, the paper's method)",
-    "total_timesteps": "environment steps in all",
-    "num_envs": "platoons simulated in parallel",
-    "num_steps": "rollout steps per platoon per update",
-    "update_epochs": "PPO epochs per update",
-    "num_minibatches": "minibatches per epoch",
-    "lr": "Adam learning rate (linearly decayed)",
-    "qp_method": "QP solver of the safety layer (qpax: comparison only, it calls LAPACK)",
-    "estimator": "HDV model in the CBFs (default: the controller's, nominal or learned)",
-    "nominal_alphas": "coefficients of the nominal HDV model a1 ds - a2 dv + a3 dv_prev "
-    "used without SI (default 1 1 1; the authors' test script uses 3 3 3)",
-    "slack_weight": "penalty b_j on the follower slacks in the safety layer's QP (paper: 1)",
-    "coupling": "how PPO meets the safety layer (docs/method.md): consistent (the paper's "
-    "estimator), authors (their code, biased), mean_penalty, mean_penalty_actor, "
-    "reward_penalty (the default)",
-    "correction_weight": "the weight lambda of the penalty couplings",
-    "updates_per_chunk": "updates between checkpoints",
-    "cost_limit": "ppo_lagrangian: the limit on the episode cost (steps with a barrier of "
-    "the layer violated, plus the collision penalty; default 10)",
-    "multiplier": "ppo_lagrangian: how the multiplier learns (gradient: projected ascent; "
-    "pid: the PID Lagrangian)",
-    "multiplier_lr": "ppo_lagrangian: the multiplier's rate of the gradient rule",
-    "multiplier_init": "ppo_lagrangian: the multiplier's initial value",
-    "pid_gains": "ppo_lagrangian: K_p K_i K_d of the PID rule",
-    "critic": "several CAVs: ippo (each CAV's critic of its own observation, the default) "
-    "or mappo (a centralised critic of the whole platoon)",
-    "pooled_si": "one SI model shared by every identified driver instead of one each",
-    "cav_reward": "several CAVs: own (each CAV's reward over its own sub-platoon, the "
-    "default) or platoon (the CAVs' mean, shared)",
-}
-CHOICES = {
-    "controller": LEARNING_CONTROLLERS,
-    "qp_method": FILTER_METHODS,
-    "estimator": ESTIMATORS,
-    "coupling": tuple(COUPLINGS),
-    "multiplier": MULTIPLIERS,
-    "critic": CRITICS,
-    "cav_reward": CAV_REWARDS,
-}
-ALIASES = {"qp_method": ("--qp",)}
-METAVARS = {"nominal_alphas": ("A1", "A2", "A3"), "pid_gains": ("KP", "KI", "KD")}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -81,129 +41,6 @@ class _Parser(argparse.ArgumentParser):
 def _error(message: str) -> int:
     print(f"jaxplatoon: error: {message}", file=sys.stderr)
     return 2
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def _add_field(parser, name: str, help: str) -> None:
-    """``--<name>`` for the TrainConfig field ``name`` (default None: the preset's)."""
-    default = getattr(TrainConfig(), name)
-    kw = {"help": help, "dest": name}
-    if isinstance(default, bool):  # --name / --no-name; unset keeps the preset's
-        kw.update(action=argparse.BooleanOptionalAction, default=None)
-    elif isinstance(default, tuple):
-        kw.update(type=type(default[0]), nargs=len(default))
-    else:
-        kw["type"] = type(default)
-    if name in CHOICES:
-        kw["choices"] = CHOICES[name]
-    if name in METAVARS:
-        kw["metavar"] = METAVARS[name]
-    parser.add_argument(*ALIASES.get(name, ()), _flag(name), **kw)
-
-
-def _add_config_options(parser) -> None:
-    """The training options ``train`` and ``sweep`` share."""
-    paper = PRESETS["paper"]
-    parser.add_argument(
-        "--preset",
-        choices=tuple(PRESETS),
-        default="fast",
-        help="fast: many platoons, large batches (default); paper: the paper's "
-        f"hyperparameters and budget ({paper.total_timesteps:,} steps, {paper.batch_size} "
-        f"per update, minibatch {paper.batch_size // paper.num_minibatches}, "
-        f"{paper.update_epochs} epochs)",
-    )
-    for name, help in CONFIG_OPTIONS.items():
-        _add_field(parser, name, help)
-    parser.add_argument(
-        "--heterogeneous", action="store_true", help="heterogeneous OVM drivers (one SI "
-        "model per platoon)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--reward",
-        choices=tuple(REWARD_PRESETS),
-        help="reward shaping: paper (spec section 3) or authors (their platoon_env.py)",
-    )
-    _add_barrier_options(parser)
-    _add_platoon_options(parser)
-    parser.add_argument(
-        "--tensorboard", action=argparse.BooleanOptionalAction, default=True, help="write "
-        "TensorBoard event files beside metrics.jsonl (default where tensorboardX is "
-        "installed; view with tensorboard --logdir runs)",
-    )  # fmt: skip
-
-
-def _add_barrier_options(parser) -> None:
-    """``--barrier`` and ``--b-lead``: the safety layer's CAV barrier (PlatoonConfig)."""
-    parser.add_argument(
-        "--barrier", choices=BARRIERS, help="the safety layer's CAV barrier: paper (h_c = "
-        "s_c - tau v_c, the default) or robust (to the car ahead braking at up to --b-lead; "
-        "docs/method.md)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--b-lead", type=float, dest="b_lead", help="the braking bound of the car ahead the "
-        "robust barrier assumes, m/s^2 (default 5)",
-    )  # fmt: skip
-
-
-def _positions(text: str) -> tuple[int, ...]:
-    """``2,5,8`` -> (2, 5, 8) (argparse's type of ``--cavs``)."""
-    try:
-        return tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated vehicle indices such as 2,5,8, got {text!r}"
-        ) from None
-
-
-def _add_platoon_options(parser) -> None:
-    """``--platoon-length`` and ``--cavs``: the platoon's size and its CAVs (PlatoonConfig)."""
-    parser.add_argument(
-        "--platoon-length", type=int, dest="platoon_length", help="vehicles in the platoon, "
-        "the head included (default 5)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--cavs", type=_positions, help="the CAVs' positions, e.g. 2,5,8 (0 is the head; "
-        "default 2): several CAVs train one shared actor (docs/multi.md)",
-    )  # fmt: skip
-
-
-def _with_platoon(platoon, args):
-    """``platoon`` with the ``--platoon-length`` and ``--cavs`` given (validated)."""
-    changes = {}
-    if args.platoon_length is not None:
-        changes["n"] = args.platoon_length
-    if args.cavs is not None:
-        changes["cavs"] = args.cavs
-    return platoon.replace(**changes) if changes else platoon
-
-
-def _with_barrier(platoon, args):
-    """``platoon`` with the ``--barrier`` and ``--b-lead`` given (validated)."""
-    changes = {k: getattr(args, k) for k in ("barrier", "b_lead") if getattr(args, k) is not None}
-    return platoon.replace(**changes) if changes else platoon
-
-
-def _config(args) -> TrainConfig:
-    """The preset with the options given; ``ValueError`` on an invalid combination."""
-    changes = {}
-    for name in CONFIG_OPTIONS:
-        value = getattr(args, name)
-        if value is not None:
-            changes[name] = tuple(value) if isinstance(value, list) else value
-    cfg = PRESETS[args.preset]
-    platoon = cfg.platoon
-    if args.heterogeneous:
-        platoon = platoon.replace(heterogeneous=True)
-    if args.reward is not None:
-        platoon = platoon.replace(reward=REWARD_PRESETS[args.reward])
-    platoon = _with_platoon(_with_barrier(platoon, args), args)
-    if platoon != cfg.platoon:
-        changes["platoon"] = platoon
-    return cfg.replace(**changes)
 
 
 def _print_progress(update: int, row: dict) -> None:
@@ -265,7 +102,7 @@ def _launch(args, run_dir: Path, what: str, table: str, headline: str, make_mesh
 
 
 def _train_args(t) -> None:
-    _add_config_options(t)
+    add_config_options(t)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--run-dir", help="default: runs/<controller>_<preset>_seed<seed>")
     t.add_argument(
@@ -318,7 +155,7 @@ def _sweep_args(w) -> None:
     from jaxplatoon.ppo.loop import BATCHINGS
     from jaxplatoon.ppo.sweep import SWEEPABLE
 
-    _add_config_options(w)
+    add_config_options(w)
     w.add_argument(
         "--grid",
         action="append",
@@ -392,7 +229,7 @@ def _evaluate_args(e) -> None:
         "--run-dir or --pretrained is given; with one, a shield (ppo_shielded: the trained "
         "actor behind the safety layer, with the run's SI)",
     )  # fmt: skip
-    _add_barrier_options(e)
+    add_barrier_options(e)
 
 
 def _evaluate(args) -> int:
@@ -413,7 +250,7 @@ def _evaluate(args) -> int:
         cfg, policy = trained
         controllers = {cfg.controller: policy, "car_following": "car_following"}
         platoon = cfg.platoon
-    platoon = _with_barrier(platoon, args)  # a run's controller behind another barrier
+    platoon = with_barrier(platoon, args)  # a run's controller behind another barrier
     print(eval_markdown(evaluate_controllers(controllers, platoon, jax.random.key(1234))))
     return 0
 
@@ -460,7 +297,7 @@ def _reproduce_args(r) -> None:
     r.add_argument("--smoke", action="store_true", help="a tiny budget that runs every stage")
     r.add_argument("--seeds", type=int, help="seeds per controller (default 5; smoke 2)")
     for name in ("slack_weight", "coupling", "correction_weight"):
-        _add_field(r, name, CONFIG_OPTIONS[name] + " (the trained controllers')")
+        add_field(r, name, CONFIG_OPTIONS[name] + " (the trained controllers')")
     r.add_argument("--no-ablation", action="store_true", help="skip the coupling ablation stage")
     r.add_argument(
         "--only", choices=("robust", "baselines", "sumo", "platoons"), help="run one stage "
@@ -507,7 +344,7 @@ def _falsify_args(f) -> None:
         "--layer", choices=("oracle", "nominal"), help="put the built-in controller behind "
         "the safety layer with this HDV estimate",
     )  # fmt: skip
-    _add_barrier_options(f)
+    add_barrier_options(f)
     f.add_argument("--out", help="output folder (default: the run directory, or "
                    "runs/falsify_<controller> or runs/falsify_pretrained_<name>)")  # fmt: skip
     f.add_argument("--budget", type=int, default=2048, help="episodes per objective and "
@@ -539,7 +376,7 @@ def _falsify(args) -> int:
         if args.layer is not None:
             return _error("--layer applies to a built-in --controller (a run has its own)")
         cfg, policy = from_args(args)
-        platoon, title = _with_barrier(cfg.platoon, args), CONTROLLERS[cfg.controller].label
+        platoon, title = with_barrier(cfg.platoon, args), CONTROLLERS[cfg.controller].label
         if platoon.barrier != cfg.platoon.barrier:
             title += f" with the {platoon.barrier} barrier"
         out = Path(args.out or args.run_dir or f"runs/falsify_pretrained_{args.pretrained}")
@@ -548,7 +385,7 @@ def _falsify(args) -> int:
     else:
         if args.controller not in BUILTIN:
             return _error(f"unknown controller {args.controller!r}; built-in: {sorted(BUILTIN)}")
-        policy, platoon = args.controller, _with_barrier(PlatoonConfig(), args)
+        policy, platoon = args.controller, with_barrier(PlatoonConfig(), args)
         title = CONTROLLERS[args.controller].label
         if args.layer is not None:
             policy = _layered(args.controller, args.layer, platoon)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from jaxplatoon import cli, controllers
+from jaxplatoon import cli, cli_options, controllers
 from jaxplatoon.figures import LABELS
 from jaxplatoon.ppo.config import TrainConfig
 
@@ -22,14 +22,14 @@ def test_the_table_decides_training_layer_estimator_and_labels():
         assert cfg.has_layer == table[name].layer
         assert cfg.estimator_kind == table[name].estimator
     assert LABELS == {n: c.label for n, c in table.items()}
-    assert cli.CHOICES["controller"] == controllers.LEARNING_CONTROLLERS
+    assert cli_options.CHOICES["controller"] == controllers.LEARNING_CONTROLLERS
     with pytest.raises(ValueError, match="controller must be one of"):
         controllers.make("nonexistent")
 
 
 def test_cli_options_are_the_config_fields():
     fields = set(TrainConfig.__dataclass_fields__)
-    assert set(cli.CONFIG_OPTIONS) <= fields
+    assert set(cli_options.CONFIG_OPTIONS) <= fields
     args = cli.build_parser().parse_args(
         ["train", "--num-envs", "8", "--qp", "exact", "--nominal-alphas", "3", "3", "3"]
     )
