@@ -67,22 +67,17 @@ def critic_input(config, obs, global_obs):
     return jnp.concatenate([tiled, obs[..., -k:]], axis=-1)
 
 
-def _dims(pc):
-    """(k, the CAV observation's size, the critic input's size) of a platoon config."""
-    lay = subplatoons.layout(pc.n, pc.cavs)
-    k, obs = len(pc.cavs), 2 * lay.size - 1 + len(pc.cavs)
-    return k, obs, obs
-
-
 def init_runner(c: single.Components, key, h: single.Hyper | None = None) -> single.RunnerState:
     """Fresh shared networks and gains, reset platoons, a fresh estimator."""
     config, pc, B = c.config, c.config.platoon, c.config.num_envs
     h = c.hyper if h is None else h
     k_env, k_actor, k_critic, k_si, k_reset, key = jax.random.split(key, 6)
     env_params = single.make_env_params(config, k_env)
-    k, d_obs, _ = _dims(pc)
-    lay = subplatoons.layout(pc.n, pc.cavs)
-    d_critic = d_obs if config.critic == "ippo" else 2 * pc.n - 1 + k
+    if h.tau is not pc.tau:  # a swept headway (traced): every CAV's CBFs use it
+        env_params = env_params.replace(tau=jnp.full_like(env_params.tau, h.tau))
+    lay, k = subplatoons.layout(pc.n, pc.cavs), len(pc.cavs)
+    d_obs = 2 * lay.size - 1 + k  # subplatoons.observations
+    d_critic = d_obs if config.critic == "ippo" else 2 * pc.n - 1 + k  # critic_input
     agent = {
         "actor": Actor().init(k_actor, jnp.zeros((d_obs,)), -5.0, 5.0),
         "critic": Critic().init(k_critic, jnp.zeros((d_critic,))),
