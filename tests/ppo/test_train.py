@@ -437,9 +437,10 @@ def test_a_short_training_run_through_the_qpax_layer():
 def test_the_end_of_a_run_through_the_cli(tmp_path, capsys, monkeypatch):
     """train to completion (figures, evaluation, status), the "already complete" path,
     evaluate --run-dir on the complete run, evaluate a built-in controller, and si-eval.
-    The first train is a process (``python -m jaxplatoon``, under the watchdog, with the
-    CLI's own compilation cache); the rest call ``cli.main``, the function that
-    ``python -m jaxplatoon`` runs, in this process (no second import of JAX)."""
+    The built-in controller is evaluated first as a process (``python -m jaxplatoon``,
+    under the watchdog, with the CLI's own compilation cache); the rest call
+    ``cli.main``, the function that ``python -m jaxplatoon`` runs, in this process (no
+    second import of JAX, and the trained run's programs compiled once)."""
     from jaxplatoon import cli
 
     monkeypatch.chdir(tmp_path)
@@ -476,17 +477,15 @@ def test_the_end_of_a_run_through_the_cli(tmp_path, capsys, monkeypatch):
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     r = subprocess.run(
-        [sys.executable, "-m", "jaxplatoon", "--watchdog", "5", "train", *tiny],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        env=env,
-    )
+        [sys.executable, "-m", "jaxplatoon", "--watchdog", "1", "evaluate", "--controller",
+         "zero"], capture_output=True, text=True, cwd=tmp_path, env=env,
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     assert "most recent call first" in r.stderr and "File " in r.stderr
+    assert r.stdout.count("| zero |") == 5
     cached = [f for f in (tmp_path / "xdg" / "jaxplatoon" / "xla").rglob("*") if f.is_file()]
     assert cached, "the CLI wrote no compiled program to its cache folder"
-    out = r.stdout
+    out = run("train", *tiny)
     run_dir = tmp_path / "run"
     for name in (
         "config.json",
