@@ -47,6 +47,9 @@ def case_study(
     reduced-order ``h_j = s_j - s_c - tau (v_j - v_c)``; ``collision_step`` (), the first
     collision's step (-1: none), ``collision_by`` (n,), whose own gaps closed then
     (:func:`jaxplatoon.collisions.first_collision`), and ``cav`` (), the CAV's index.
+    Several CAVs: ``u``, ``u_rl``, ``u_safe`` (T, k), ``h_cav`` (T+1, k) every CAV's
+    barrier, ``h_followers`` every CAV's followers' (:func:`jaxplatoon.barriers.
+    barrier_values`) and ``cav`` (k,) their indices.
     """
     T = params.episode_steps if steps is None else int(steps)
     traj = rollout(policy, key, params, T, state)
@@ -65,7 +68,7 @@ def case_study(
         "h_followers": h_f,
         "collision_step": step,
         "collision_by": by,
-        "cav": jnp.int32(params.cav),
+        "cav": jnp.asarray(params.cavs or params.cav, jnp.int32),
     }
 
 
@@ -83,7 +86,7 @@ def until_collision(study: dict) -> dict:
 
     out = {k: np.asarray(v) for k, v in study.items()}
     step = int(out["collision_step"])
-    cav = int(out["cav"])
+    cav = int(out["cav"]) if out["cav"].ndim == 0 else tuple(out["cav"].tolist())
     out["collided"] = describe(out["collision_by"], cav) if "collision_by" in out else None
     if step >= 0:
         for k in STATE_SERIES:

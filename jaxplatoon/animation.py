@@ -7,7 +7,9 @@ other:
 
 - the road, in a frame moving at the equilibrium speed v* (a vehicle drawn standing still
   drives at v*; lane marks pass at the platoon's true speed); the head in grey, the HDVs
-  in blue, the CAV in red; each gap labelled with its spacing (red once it closes);
+  in blue, the CAV in red (every CAV, each with its own arrows and barrier, in a platoon
+  of several: a longer platoon gets a longer road); each gap labelled with its spacing
+  (red once it closes);
 - the CAV's executed acceleration u as an arrow, with the policy's request u_rl beside it
   (dashed) and the CAV outlined in orange while the safety layer moves it (|u - u_rl| >
   :data:`ACTS`);
@@ -49,29 +51,45 @@ class Scene(NamedTuple):
     roles: tuple  # (n,) "head", "HDV" or "CAV"
     names: tuple  # (n,) "head", "HDV 1", "CAV", ...
     h: dict  # {"h_c": ..., "h_3": ...}: the CBF values, m
-    u: float | None  # the CAV's executed acceleration, m/s^2
-    u_rl: float | None  # the policy's request before the safety layer, m/s^2
+    u: float | np.ndarray | None  # the CAV's executed acceleration, m/s^2 (one per CAV)
+    u_rl: float | np.ndarray | None  # the policy's request before the safety layer, m/s^2
     road: float  # m the head has driven (places the lane marks)
     crash: str | None = None  # who ran into whom, on a rollout's last (collision) frame
 
     @property
+    def acting(self) -> np.ndarray:
+        """(k,) bool: where the safety layer moves each CAV's command."""
+        if self.u is None or self.u_rl is None:
+            return np.zeros(self.roles.count("CAV"), bool)
+        return np.abs(np.ravel(self.u) - np.ravel(self.u_rl)) > ACTS
+
+    @property
     def layer_acts(self) -> bool:
-        return self.u is not None and self.u_rl is not None and abs(self.u - self.u_rl) > ACTS
+        return bool(np.any(self.acting))
 
     @property
     def collided(self) -> bool:
         return bool(np.any(self.s[1:] <= 0.0))
 
 
-def roles(n: int, cav: int) -> tuple[tuple, tuple]:
-    """``(roles, names)`` of a platoon of ``n`` with the CAV at ``cav``."""
-    role = tuple("head" if i == 0 else "CAV" if i == cav else "HDV" for i in range(n))
-    names = tuple("head" if i == 0 else "CAV" if i == cav else f"HDV {i}" for i in range(n))
-    return role, names
+def roles(n: int, cav) -> tuple[tuple, tuple]:
+    """``(roles, names)`` of a platoon of ``n`` with the CAV at ``cav`` (or the CAVs, a
+    tuple: each named ``CAV i``)."""
+    from jaxplatoon.collisions import vehicle_name
+
+    cavs = (cav,) if isinstance(cav, int) else tuple(cav)
+    role = tuple("head" if i == 0 else "CAV" if i in cavs else "HDV" for i in range(n))
+    return role, tuple(vehicle_name(i, cav) for i in range(n))
 
 
-def cbf_names(n: int, cav: int) -> tuple:
-    return ("h_c", *(f"h_{j}" for j in range(cav + 1, n)))
+def cbf_names(n: int, cav) -> tuple:
+    """The CBF values' names: ``h_c`` and each follower's ``h_j``; several CAVs: each
+    CAV's ``h_c<i>``, then every CAV's followers' (:func:`jaxplatoon.barriers.barrier_values`)."""
+    if isinstance(cav, int):
+        return ("h_c", *(f"h_{j}" for j in range(cav + 1, n)))
+    ends = (*cav[1:], n)
+    followers = [j for c, e in zip(cav, ends, strict=True) for j in range(c + 1, e)]
+    return (*(f"h_c{c}" for c in cav), *(f"h_{j}" for j in followers))
 
 
 def scene(s, v, cav: int, tau: float, *, t=0.0, head=0.0, road=0.0, u=None, u_rl=None,
@@ -89,8 +107,8 @@ def scene(s, v, cav: int, tau: float, *, t=0.0, head=0.0, road=0.0, u=None, u_rl
         h = np.concatenate([[h_c], h_f])
     values = np.asarray(h, np.float64)
     role, names = roles(len(s), cav)
-    u = None if u is None else float(u)
-    u_rl = None if u_rl is None else float(u_rl)
+    u, u_rl = (None if x is None else float(x) if np.ndim(x) == 0 else np.asarray(x, float)
+               for x in (u, u_rl))  # fmt: skip
     return Scene(float(t), head - gaps, v, s, role, names,
                  dict(zip(cbf_names(len(s), cav), values.tolist(), strict=True)),
                  u, u_rl, float(road), crash)  # fmt: skip
@@ -110,8 +128,10 @@ def scenes(study: dict, tau: float, v_star: float) -> list[Scene]:
     road = np.concatenate([[0.0], np.cumsum(v0[:-1] * dt)])
     head = road - v_star * t
     u, u_rl = np.asarray(study["u"]), np.asarray(study["u_rl"])
-    cav = int(study["cav"])
-    h = np.concatenate([np.asarray(study["h_cav"])[:, None], study["h_followers"]], axis=1)
+    cav = np.asarray(study["cav"])  # the CAV's index, or the CAVs' (several)
+    cav = int(cav) if cav.ndim == 0 else tuple(cav.tolist())
+    h_cav = np.asarray(study["h_cav"])
+    h = np.concatenate([h_cav[:, None] if h_cav.ndim == 1 else h_cav, study["h_followers"]], 1)
     out = []
     for i in range(len(t)):
         k = min(i, len(u) - 1)  # the command taken from state i (the last state: the last)
@@ -172,13 +192,8 @@ class View:
         ]  # fmt: skip
         self.speeds = [road.text(0, -0.75, "", ha="center", fontsize=6) for _ in range(n)]
         self.gaps = [road.text(0, 0.35, "", ha="center", fontsize=6) for _ in range(n)]
-        self.cav = first.roles.index("CAV")
-        (self.u_arrow,) = road.plot([], [], color="tab:red", lw=2.5, zorder=4,
-                                    solid_capstyle="butt")  # fmt: skip
-        (self.u_head,) = road.plot([], [], marker=">", color="tab:red", ms=5, zorder=4, ls="")
-        (self.rl_arrow,) = road.plot([], [], color="0.35", lw=1.2, ls="--", zorder=4)
-        (self.rl_head,) = road.plot([], [], marker=">", color="0.35", ms=4, zorder=4, ls="",
-                                    mfc="none")  # fmt: skip
+        self.cavs = [i for i, r in enumerate(first.roles) if r == "CAV"]
+        self.arrows = [_arrows(road) for _ in self.cavs]  # per CAV: (u line, head, u_rl ...)
         self.said = road.text(lim.x[0] + 1, 2.75, "", fontsize=7)
         self.head = road.set_title("", fontsize=8, loc="left")
         self.bar_rects = None
@@ -211,7 +226,7 @@ class View:
     def artists(self) -> list:
         """What :meth:`show` moves, in drawing order."""
         out = [self.marks, *self.boxes, *self.names, *self.speeds, *self.gaps[1:]]
-        out += [self.u_arrow, self.u_head, self.rl_arrow, self.rl_head, self.said, self.head]
+        out += [a for arrows in self.arrows for a in arrows] + [self.said, self.head]
         out += list(self.bar_rects or ())
         if self.lines is not None:
             out += [*self.lines.values(), self.acts, self.cursor]
@@ -227,8 +242,9 @@ class View:
         starts = np.arange(first, hi + LANE_MARK, LANE_MARK) + (sc.front[0] - sc.road) % LANE_MARK
         xs = np.stack([starts, starts + 3.0, np.full_like(starts, np.nan)], 1).ravel()
         self.marks.set_data(xs, np.where(np.isnan(xs), np.nan, -0.35))
+        acts = dict(zip(self.cavs, sc.acting, strict=True))
         for k, x in enumerate(sc.front):
-            acting = k == self.cav and sc.layer_acts
+            acting = bool(acts.get(k, False))
             box = self.boxes[k]
             box.set_x(x - VEHICLE_LENGTH)
             box.set_edgecolor(LAYER_COLOR if acting else "k")
@@ -240,21 +256,11 @@ class View:
                 self.gaps[k].set_position((x + sc.s[k] / 2, 0.35))
                 self.gaps[k].set_text(f"{sc.s[k]:.1f} m")
                 self.gaps[k].set_color("tab:red" if sc.s[k] <= 0 else "0.2")
-        centre = sc.front[self.cav] - VEHICLE_LENGTH / 2
-        for line, head, u, y in ((self.u_arrow, self.u_head, sc.u, 1.95),
-                                 (self.rl_arrow, self.rl_head, sc.u_rl, 2.3)):  # fmt: skip
-            if u is None:
-                line.set_data([], [])
-                head.set_data([], [])
-                continue
-            tip = centre + ARROW * u
-            line.set_data([centre, tip], [y, y])
-            head.set_data([tip], [y])
-            head.set_marker(">" if u >= 0 else "<")
+        for j, c in enumerate(self.cavs):
+            _show_arrows(self.arrows[j], sc.front[c] - VEHICLE_LENGTH / 2, _at(sc.u, j),
+                         _at(sc.u_rl, j))  # fmt: skip
         if sc.u is not None:
-            said = f"u {sc.u:+.2f}" + ("" if sc.u_rl is None else f"  u_rl {sc.u_rl:+.2f}")
-            layer = f"   layer {sc.u - sc.u_rl:+.2f} m/s^2" if sc.layer_acts else ""
-            self.said.set_text(said + " m/s^2" + layer)
+            self.said.set_text(_said(sc))
             self.said.set_color(LAYER_COLOR if sc.layer_acts else "0.2")
         crash = f"  COLLISION: {sc.crash}" if sc.crash else "  COLLISION" if sc.collided else ""
         self.head.set_text(f"{self.title}   t = {sc.t:5.1f} s{crash}".strip())
@@ -270,6 +276,51 @@ class View:
             y0 = self.lim.h[0] + 0.03 * (self.lim.h[1] - self.lim.h[0])
             self.acts.set_data(t, np.where(self.acting[: i + 1], y0, np.nan))
             self.cursor.set_xdata([t[-1], t[-1]])
+
+
+def _arrows(road) -> tuple:
+    """One CAV's arrows: its executed u (line, head) and its request u_rl (dashed)."""
+    (u_line,) = road.plot([], [], color="tab:red", lw=2.5, zorder=4, solid_capstyle="butt")
+    (u_head,) = road.plot([], [], marker=">", color="tab:red", ms=5, zorder=4, ls="")
+    (rl_line,) = road.plot([], [], color="0.35", lw=1.2, ls="--", zorder=4)
+    (rl_head,) = road.plot([], [], marker=">", color="0.35", ms=4, zorder=4, ls="", mfc="none")
+    return u_line, u_head, rl_line, rl_head
+
+
+def _at(u, j: int):
+    """CAV ``j``'s entry of a command (a float for one CAV), or None."""
+    return None if u is None else float(np.ravel(u)[j])
+
+
+def _show_arrows(arrows, centre: float, u, u_rl) -> None:
+    """Place one CAV's arrows from its centre: u at 1.95, u_rl at 2.3 above the road."""
+    u_line, u_head, rl_line, rl_head = arrows
+    for line, head, value, y in ((u_line, u_head, u, 1.95), (rl_line, rl_head, u_rl, 2.3)):
+        if value is None:
+            line.set_data([], [])
+            head.set_data([], [])
+            continue
+        tip = centre + ARROW * value
+        line.set_data([centre, tip], [y, y])
+        head.set_data([tip], [y])
+        head.set_marker(">" if value >= 0 else "<")
+
+
+def _said(sc: Scene) -> str:
+    """The commands in words: ``u +1.00  u_rl +3.00 m/s^2   layer -2.00 m/s^2`` (one CAV),
+    or each CAV's u, with the layer's corrections where it acts."""
+    if np.ndim(sc.u) == 0:
+        said = f"u {sc.u:+.2f}" + ("" if sc.u_rl is None else f"  u_rl {sc.u_rl:+.2f}")
+        layer = f"   layer {sc.u - sc.u_rl:+.2f} m/s^2" if sc.layer_acts else ""
+        return said + " m/s^2" + layer
+    names = [n for n, r in zip(sc.names, sc.roles, strict=True) if r == "CAV"]
+    parts = [f"{n} {u:+.2f}" for n, u in zip(names, np.ravel(sc.u), strict=True)]
+    said = "u " + ", ".join(parts) + " m/s^2"
+    if sc.layer_acts:
+        fix = np.ravel(sc.u) - np.ravel(sc.u_rl)
+        said += "   layer " + ", ".join(f"{n} {d:+.2f}" for n, d, a in
+                                         zip(names, fix, sc.acting, strict=True) if a)  # fmt: skip
+    return said
 
 
 def _figure(rows: int, width: float = 9.0, row_height: float = 2.6):
@@ -333,7 +384,8 @@ def render_frames(rows: list[list[Scene]], titles, frames, dpi: int = 80):
     row. The panels' axes and labels are drawn once; each frame restores them and draws
     only the moving artists (matplotlib's blitting)."""
     lim = limits(rows)
-    fig, axes = _figure(len(rows))
+    n = len(rows[0][0].front)  # a longer platoon gets a longer road
+    fig, axes = _figure(len(rows), width=max(9.0, 1.1 * n))
     fig.set_dpi(dpi)
     views = [View(*ax, r, lim, t) for ax, r, t in zip(axes, rows, titles, strict=True)]
     moving = [a for v in views for a in v.artists()]
@@ -384,11 +436,10 @@ def animate_controllers(controllers: dict, path, *, disturbance=None, platoon=No
 
     from jaxplatoon import env
     from jaxplatoon.analysis import case_study
-    from jaxplatoon.config import PlatoonConfig, require_one_cav
+    from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.controllers import as_policy
 
     platoon = PlatoonConfig() if platoon is None else platoon
-    require_one_cav(platoon, "animate")
     params = env.make_params(platoon.replace(heterogeneous=False))
     if disturbance is not None:
         params = env.scenario_params(params, disturbance)

@@ -42,7 +42,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxplatoon import cbf
 from jaxplatoon.config import BARRIERS as BARRIER_NAMES
@@ -182,7 +184,17 @@ def barrier(params) -> Barrier:
 
 def barrier_values(s, v, params):
     """The CBF values at one state: ``(h_c, h_followers (n_f,))`` in m, ``h_c`` the chosen
-    barrier's and the followers' the paper's reduced-order ``h_j``."""
+    barrier's and the followers' the paper's reduced-order ``h_j``. Several CAVs: every
+    CAV's ``h_c`` (k,) and every CAV's followers' ``h_j``, front to back (each on the CAV's
+    own view, :mod:`jaxplatoon.subplatoons`)."""
+    if params.cavs:
+        from jaxplatoon import subplatoons
+
+        lay = subplatoons.layout(params.n, params.cavs)
+        one = subplatoons.view_params(params, lay.size)
+        s_v, v_v, _ = subplatoons.view(s, v, v, lay)
+        h_c, h_f = jax.vmap(lambda s, v: barrier_values(s, v, one))(s_v, v_v)
+        return h_c, h_f[np.asarray(lay.valid[:, 2:])]
     _, h_f = cbf.cbf_values(s, v, params.cav, params.tau)
     return barrier(params).h_cav(s, v, params), h_f
 

@@ -236,6 +236,7 @@ def _evaluate(args) -> int:
     import jax
 
     from jaxplatoon.config import PlatoonConfig
+    from jaxplatoon.controllers import car_following
     from jaxplatoon.evaluation import eval_markdown, evaluate_controllers
 
     trained = from_args(args)
@@ -251,6 +252,16 @@ def _evaluate(args) -> int:
         controllers = {cfg.controller: policy, "car_following": "car_following"}
         platoon = cfg.platoon
     platoon = with_barrier(platoon, args)  # a run's controller behind another barrier
+    if platoon.cavs:  # several CAVs (jaxplatoon.multi.evaluate)
+        from jaxplatoon.multi import evaluate as multi_eval
+
+        controllers["car_following"] = car_following
+        print(
+            multi_eval.eval_markdown(
+                multi_eval.evaluate(controllers, platoon, jax.random.key(1234))
+            )
+        )
+        return 0
     print(eval_markdown(evaluate_controllers(controllers, platoon, jax.random.key(1234))))
     return 0
 
@@ -444,8 +455,8 @@ def _animate_args(a) -> None:
 
 
 def _animate_controller(spec: str):
-    """``(title, controller, platoon)`` of a run directory, a shipped or a built-in name."""
-    from jaxplatoon.config import PlatoonConfig
+    """``(title, controller, platoon)`` of a run directory, a shipped or a built-in name (a
+    built-in's platoon None: the others', or the paper's)."""
     from jaxplatoon.controllers import CONTROLLERS
     from jaxplatoon.pretrained import NAMES
 
@@ -456,7 +467,7 @@ def _animate_controller(spec: str):
         cfg, policy = load_trained(pretrained=spec)
         return f"{CONTROLLERS[spec].label} (shipped)", policy, cfg.platoon
     if spec in BUILTIN:
-        return CONTROLLERS[spec].label, spec, PlatoonConfig()
+        return CONTROLLERS[spec].label, spec, None
     raise ValueError(
         f"{spec!r} is no run directory, shipped controller ({', '.join(NAMES)}) or built-in "
         f"one ({', '.join(BUILTIN)})"
@@ -474,8 +485,10 @@ def _animate(args) -> int:
             return _error(f"--{name} must be >= 1, got {getattr(args, name)}")
     if not args.controllers:
         return _error("give at least one controller")
+    from jaxplatoon.config import PlatoonConfig
+
     rows = [_animate_controller(spec) for spec in args.controllers]
-    platoons = {r[2] for r in rows}
+    platoons = {r[2] for r in rows} - {None} or {PlatoonConfig()}
     if len(platoons) > 1:
         return _error("the controllers were trained on different platoons; animate them apart")
     disturbance = None if args.scenario == "training" else case_studies()[args.scenario]

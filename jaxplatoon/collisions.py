@@ -52,12 +52,14 @@ def kinds(by, cav: int) -> dict:
     }
 
 
-def vehicle_name(i: int, cav: int) -> str:
-    """``head``, ``CAV`` or ``HDV i``."""
+def vehicle_name(i: int, cav) -> str:
+    """``head``, ``CAV`` or ``HDV i``; with several CAVs (``cav`` a tuple) ``CAV i``."""
+    if not isinstance(cav, int):
+        return "head" if i == 0 else f"CAV {i}" if i in cav else f"HDV {i}"
     return "head" if i == 0 else "CAV" if i == cav else f"HDV {i}"
 
 
-def describe(by, cav: int) -> str | None:
+def describe(by, cav) -> str | None:
     """Who ran into whom, e.g. ``"CAV into HDV 1"`` (several joined by ``"; "``), or None
     for no collision."""
     by = np.asarray(by, bool)

@@ -15,10 +15,8 @@ round-off on a barrier held at its boundary, not a violation.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from jaxplatoon import subplatoons
 from jaxplatoon.barriers import barrier_values
 
 H_TOL = 1e-4  # m, the tolerance below zero before h counts as negative
@@ -27,13 +25,7 @@ H_TOL = 1e-4  # m, the tolerance below zero before h counts as negative
 def violated(s, v, params):
     """Whether some barrier of the layer is below ``-H_TOL`` at spacings ``s``, speeds ``v``
     (n,): the CAV's, or a follower's (of any CAV, with several)."""
-    if params.cavs:
-        lay = subplatoons.layout(params.n, params.cavs)
-        s_v, v_v, _ = subplatoons.view(s, v, v, lay)
-        one = subplatoons.view_params(params, lay.size)
-        h_c, h_f = jax.vmap(lambda s, v: barrier_values(s, v, one))(s_v, v_v)
-    else:
-        h_c, h_f = barrier_values(s, v, params)
+    h_c, h_f = barrier_values(s, v, params)
     return jnp.any(h_c < -H_TOL) | jnp.any(h_f < -H_TOL)
 
 

@@ -40,10 +40,15 @@ def from_args(args, load=None):
 
 def load_trained(run_dir=None, pretrained=None, shield=None):
     """``(config, policy)`` of a run directory's newest checkpoint or a shipped name; with
-    ``shield`` (a :data:`~jaxplatoon.controllers.SHIELDS` name) its actor behind the layer."""
+    ``shield`` (a :data:`~jaxplatoon.controllers.SHIELDS` name) its actor behind the layer.
+    A run of several CAVs gives :func:`jaxplatoon.multi.evaluate.trained_policy`."""
     from jaxplatoon.ppo.policy import trained_policy
 
     cfg, parts = load_parts(run_dir, pretrained, shield)
+    if cfg.platoon.cavs:
+        from jaxplatoon.multi.evaluate import trained_policy as multi_policy
+
+        return cfg, multi_policy(parts, cfg)
     return cfg, trained_policy(parts, cfg)
 
 

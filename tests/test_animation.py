@@ -107,3 +107,26 @@ def test_the_cli_animates_the_shipped_controllers_in_s2_by_default(tmp_path, cap
     assert cli.main(["animate", "nope", "--out", str(out)]) == 2
     assert "no run directory, shipped controller" in capsys.readouterr().err
     assert cli.main(["animate", "zero", "--stride", "0"]) == 2
+
+
+def test_a_platoon_of_several_cavs_is_drawn_with_each_cavs_barrier_and_arrows(tmp_path):
+    """Ten vehicles, CAVs 2, 5 and 8 (car-following, HDV 4 braking ahead of CAV 5): every
+    CAV named and coloured, each CAV's h_c and its followers' h_j (the multi-CAV
+    barrier values), the layer marked on the CAV it moves alone, and the file written."""
+    pc = PlatoonConfig(n=10, cavs=(2, 5, 8), barrier="paper")
+    params = env.scenario_params(env.make_params(pc), case_studies()["S1_hdv1_brakes"])
+    st = jax.device_get(case_study(as_policy("car_following"), params, jax.random.key(0), 20))
+    rows = animation.scenes(st, float(params.tau), float(params.v_star))
+    sc = rows[10]
+    assert sc.roles.count("CAV") == 3 and sc.names[5] == "CAV 5" and sc.names[4] == "HDV 4"
+    assert list(sc.h) == ["h_c2", "h_c5", "h_c8", "h_3", "h_4", "h_6", "h_7", "h_9"]
+    h_c, h_f = barrier_values(st["s"][10], st["v"][10], params)
+    np.testing.assert_allclose(list(sc.h.values()), [*h_c, *h_f], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(sc.h["h_c5"], st["s"][10][5] - params.tau * st["v"][10][5],
+                               rtol=1e-5)  # fmt: skip
+    moved = sc._replace(u_rl=np.asarray(sc.u) + np.array([0.0, 1.0, 0.0]))
+    assert moved.acting.tolist() == [False, True, False] and "CAV 5 -1.00" in animation._said(moved)
+    path = animation.animate({"three CAVs": st}, tmp_path / "m.gif", stride=5,
+                             tau=float(params.tau), v_star=float(params.v_star))  # fmt: skip
+    with Image.open(path) as im:
+        assert im.n_frames == 5 and im.size[0] > 720  # a longer road for a longer platoon
