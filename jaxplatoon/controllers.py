@@ -33,9 +33,9 @@ def car_following(key, obs, state, params):
 
 
 def zero_accel(key, obs, state, params):
-    """The CAV cruises (u = 0): a trivial reference controller."""
-    del key, obs, state, params
-    return jnp.float32(0.0), {}
+    """The CAV cruises (u = 0; every CAV, with several): a trivial reference controller."""
+    del key, obs, state
+    return jnp.zeros((len(params.cavs),) if params.cavs else (), jnp.float32), {}
 
 
 class Controller(NamedTuple):

@@ -100,3 +100,25 @@ def test_bad_input_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path):
     with pytest.raises(ValueError, match="unknown SUMO drivers"):
         world.SumoWorld(PlatoonConfig(), "wiedemann", np.full(5, 20.0), np.full(5, 15.0),
                         np.zeros(5, bool))  # fmt: skip
+
+
+@needs_sumo
+def test_several_cavs_in_sumo_drive_as_in_our_simulator():
+    """Ten vehicles on IDM with CAVs 2, 5 and 8 commanded to cruise (u = 0, SUMO's speed
+    checks off), the head's random walk replayed into SUMO: with SUMO's position update
+    the two worlds' gaps and speeds agree over the episode, every CAV's barrier too."""
+    import jax
+
+    from jaxplatoon.sumo import drive
+    from jaxplatoon.sumo.report import compare_worlds
+
+    pc = PlatoonConfig(n=10, cavs=(2, 5, 8), model="idm", position_update="semi_implicit",
+                       episode_steps=150)  # fmt: skip
+    out = compare_worlds(drive.builtin_agent("zero"), pc, "training", "idm", jax.random.key(0))
+    ours, sumo = out["ours"], out["sumo"]
+    assert ours["s"].shape == sumo["s"].shape == (151, 10)
+    assert np.max(np.abs(ours["s"] - sumo["s"])) < GAP_TOL
+    assert np.max(np.abs(ours["v"] - sumo["v"])) < SPEED_TOL
+    np.testing.assert_allclose(ours["metrics"]["min_h_cav"], sumo["metrics"]["min_h_cav"],
+                               atol=GAP_TOL)  # fmt: skip
+    assert len(ours["metrics"]["min_h_cav"]) == 3

@@ -19,22 +19,34 @@ from jaxplatoon.collisions import KINDS, first_collision
 from jaxplatoon.controllers import car_following
 from jaxplatoon.multi import layer
 from jaxplatoon.ppo.networks import Actor
-from jaxplatoon.rollout import Trajectory, rollout
+from jaxplatoon.rollout import H_TOL, LAYER_ACTS, Trajectory, rollout
 
 
 def trained_policy(runner, config):
     """The trained CAVs: the shared actor's mean for every CAV through its own layer,
     passed through the layer again (as the one-CAV :func:`jaxplatoon.ppo.trained_policy`),
     with the run's final identification state (platoon 0's for per-platoon models)."""
+    act = identifying_policy(runner, config)
+    si_state = runner.si_state
+    if act.estimator.platoon_axis is not None and si_state is not None:
+        si_state = jax.tree.map(lambda x: x[0], si_state)
+
+    def policy(key, obs, state, params):
+        return act(si_state, key, obs, state, params)
+
+    return policy
+
+
+def identifying_policy(runner, config):
+    """:func:`trained_policy` with the identification state an argument (as the one-CAV
+    :func:`jaxplatoon.ppo.identifying_policy`): ``policy(si_state, key, obs, state,
+    params) -> (u (k,), extras)``, with ``policy.estimator``."""
     from jaxplatoon.multi.train import own_observations
     from jaxplatoon.ppo.train import components
 
     agent, c = jax.lax.stop_gradient(runner.agent), components(config)
-    si_state = runner.si_state
-    if c.estimator.platoon_axis is not None and si_state is not None:
-        si_state = jax.tree.map(lambda x: x[0], si_state)
 
-    def policy(key, obs, state, params):
+    def policy(si_state, key, obs, state, params):
         del key, obs
         f_hat = c.estimator.predict(si_state, state, params)
         mu = Actor().apply(agent["actor"], own_observations(state.s, state.v, params),
@@ -44,6 +56,7 @@ def trained_policy(runner, config):
         )
         return u, {"u_safe": u - mu, "infeasible": info.infeasible}
 
+    policy.estimator = c.estimator
     return policy
 
 
@@ -60,7 +73,9 @@ def kinds(by, cavs: tuple[int, ...]) -> dict:
 
 def metrics(traj: Trajectory, params) -> dict:
     """One rollout's metrics: ``collision`` and its kinds (:func:`kinds`), ``min_h_cav``
-    (k,) every CAV's barrier minimum, ``return`` (k,), ``min_spacing`` (n - 1,) and
+    and ``steps_h_negative`` (k,) every CAV's barrier minimum and its steps below
+    ``-H_TOL``, ``return`` (k,), ``min_spacing`` (n - 1,), ``layer_acts`` (the share of
+    steps the layer moves some CAV, where the policy reports ``u_safe``) and
     ``string_stability`` (the tail's speed-deviation energy over the largest of the
     vehicles ahead of the first CAV, as :func:`jaxplatoon.rollout.metrics`). One CAV
     (``params.cavs`` empty) is its own view, the platoon from its leader on."""
@@ -72,15 +87,20 @@ def metrics(traj: Trajectory, params) -> dict:
     h = jax.vmap(jax.vmap(lambda s, v: barriers.barrier(one).h_cav(s, v, one)))(s_v, v_v)
     step, by = first_collision(traj.s)
     dev = jnp.sum((traj.v - params.v_star) ** 2, axis=0)
-    return {
+    out = {
         "collision": jnp.any(by),
         "collision_by": by,
         **{f"collision_{k}": x for k, x in kinds(by, cavs).items()},
         "min_h_cav": jnp.min(h, axis=0),
+        "steps_h_negative": jnp.sum(h < -H_TOL, axis=0),
         "return": jnp.sum(traj.reward.reshape(traj.reward.shape[0], -1), axis=0),
         "min_spacing": jnp.min(traj.s[:, 1:], axis=0),
         "string_stability": dev[-1] / jnp.maximum(jnp.max(dev[: cavs[0]]), 1e-9),
     }
+    if "u_safe" in traj.extras:  # the share of steps the layer moves some CAV
+        moved = jnp.abs(traj.extras["u_safe"].reshape(traj.reward.shape[0], -1)) > LAYER_ACTS
+        out["layer_acts"] = jnp.mean(jnp.any(moved, axis=-1))
+    return out
 
 
 def case_studies(platoon) -> dict:

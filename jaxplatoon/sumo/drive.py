@@ -22,8 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxplatoon import env, scenarios, si
-from jaxplatoon.config import require_one_cav
+from jaxplatoon import env, scenarios, si, subplatoons
 from jaxplatoon.controllers import BUILTIN
 from jaxplatoon.rollout import Trajectory, metrics
 from jaxplatoon.sumo.world import SumoWorld
@@ -38,7 +37,6 @@ def scenario_names() -> tuple[str, ...]:
 
 def scenario_params(platoon, name: str) -> env.EnvParams:
     """The :class:`~jaxplatoon.env.EnvParams` of scenario ``name`` (:func:`scenario_names`)."""
-    require_one_cav(platoon, "the SUMO bridge")
     cases = scenarios.case_studies()
     key = ALIASES.get(name, name)
     params = env.make_params(platoon.replace(heterogeneous=False))
@@ -72,15 +70,19 @@ def builtin_agent(name: str) -> Agent:
         return policy(None, env.observation(state, params), state, params)
 
     def observe(si_state, s, v, v_next, t, params):
-        return si_state, jnp.zeros((len(si.positions(params.n, params.cav)),))
+        return si_state, jnp.zeros((len(_positions(params)),))
 
     return Agent(jax.jit(act), jax.jit(observe), None, name != "car_following")
 
 
 def trained_agent(config, parts) -> Agent:
-    """A trained run's controller (:func:`jaxplatoon.ppo.identifying_policy`) with its
-    identification state of platoon 0, identifying online."""
-    from jaxplatoon.ppo.policy import identifying_policy
+    """A trained run's controller (:func:`jaxplatoon.ppo.identifying_policy`; several CAVs:
+    :func:`jaxplatoon.multi.evaluate.identifying_policy`) with its identification state of
+    platoon 0, identifying online."""
+    if config.platoon.cavs:
+        from jaxplatoon.multi.evaluate import identifying_policy
+    else:
+        from jaxplatoon.ppo.policy import identifying_policy
 
     policy = identifying_policy(parts, config)
     est = policy.estimator
@@ -97,12 +99,22 @@ def trained_agent(config, parts) -> Agent:
     def observe(si_state, s, v, v_next, t, params):  # step t's key: its replay samples
         x, y = si.transitions(s, v, v_next, params)
         st = env.EnvState(s=s, v=v, t=jnp.int32(0))
-        pred = est.predict(one(si_state), st, params)[jnp.array(si.positions(params.n, params.cav))]
+        pred = est.predict(one(si_state), st, params)[jnp.array(_positions(params))]
         key = jax.random.fold_in(jax.random.key(0), t)
         new, _ = est.observe(key, si_state, x[None], y[None], jnp.ones((1,), bool))
         return new, (pred - y) ** 2
 
     return Agent(jax.jit(act), jax.jit(observe), state0, True)
+
+
+def _positions(params) -> tuple[int, ...]:
+    """The drivers the layer reads (:func:`jaxplatoon.si.positions`), of every CAV."""
+    return si.positions(params.n, params.cavs or params.cav)
+
+
+def _cav_index(platoon):
+    """The CAVs' indices into a vehicle axis: an int for one, a list for several."""
+    return list(platoon.cavs) if platoon.cavs else platoon.cav
 
 
 @jax.jit
@@ -124,7 +136,7 @@ def _loop(agent: Agent, params, s0, v0, steps: int, world_step):
     for t in range(steps):
         state = env.EnvState(s=jnp.asarray(s), v=jnp.asarray(v), t=jnp.int32(t))
         u, ex = agent.act(si_state, state, params)
-        s_next, v_next, collided = world_step(t, state, float(u), v)
+        s_next, v_next, collided = world_step(t, state, np.asarray(u, np.float32), v)
         v_next = jnp.asarray(v_next)
         si_state, err = agent.observe(si_state, state.s, state.v, v_next, state.t, params)
         S.append(np.asarray(s_next, np.float32))
@@ -148,7 +160,7 @@ def run_ours(agent: Agent, params, steps: int, key):
         mask, value = _override(jnp.int32(t), state.v[0], params)
         masks.append(np.asarray(mask))
         values.append(np.asarray(value))
-        nxt, _ = _ours(state, jnp.float32(u), keys[t], params)
+        nxt, _ = _ours(state, jnp.asarray(u, jnp.float32), keys[t], params)
         return np.asarray(nxt.s), np.asarray(nxt.v), bool(np.any(np.asarray(nxt.s)[1:] <= 0))
 
     s0, v0 = env.equilibrium(params).s, env.equilibrium(params).v
@@ -163,7 +175,7 @@ def run_sumo(agent, params, platoon, drivers, v_head, overrides, seed=0, step_me
     eq = env.equilibrium(params)
     driven = np.zeros(platoon.n, bool)
     driven[0] = True
-    driven[platoon.cav] = agent.drives
+    driven[_cav_index(platoon)] = agent.drives
     lo, hi = float(params.a_min), float(params.a_max)
     dt = float(params.dt)
     with SumoWorld(platoon, drivers, eq.s, eq.v, driven, step_method, seed) as world:
@@ -172,7 +184,8 @@ def run_sumo(agent, params, platoon, drivers, v_head, overrides, seed=0, step_me
             target = np.full(platoon.n, np.nan)
             target[0] = v_head[t + 1]
             if agent.drives:
-                target[platoon.cav] = v[platoon.cav] + dt * np.clip(u, lo, hi)
+                cav = _cav_index(platoon)
+                target[cav] = v[cav] + dt * np.clip(u, lo, hi)
             mask, value = overrides[0][t], overrides[1][t]
             for i in np.flatnonzero(mask[1:]) + 1:
                 target[i] = v[i] + dt * value[i]
@@ -188,11 +201,18 @@ def trajectory(S, V, extras, params) -> Trajectory:
     s, v = jnp.asarray(S), jnp.asarray(V)
     a = (v[1:] - v[:-1]) / params.dt
     states = env.EnvState(s=s[1:], v=v[1:], t=jnp.arange(1, s.shape[0]))
-    terms = jax.vmap(env.reward_terms, in_axes=(0, None))(states, params)
+    reward_terms = env.cav_reward_terms if params.cavs else env.reward_terms
+    terms = jax.vmap(reward_terms, in_axes=(0, None))(states, params)
     collided = jnp.any(s[1:, 1:] <= 0.0, axis=-1)
+    if params.cavs:  # every CAV's penalty where a gap of its own sub-platoon closed
+        lay = subplatoons.layout(params.n, params.cavs)
+        collided = jax.vmap(lambda c: subplatoons.own_collisions(c, lay))(
+            jnp.concatenate([jnp.zeros_like(s[1:, :1], bool), s[1:, 1:] <= 0.0], axis=-1)
+        )
     terms = dict(terms, collision=jnp.where(collided, -params.reward.collision_penalty, 0.0))
     reward = terms["stability"] + terms["efficiency"] + terms["safety"] + terms["collision"]
-    return Trajectory(s, v, a, a[:, params.cav], reward, terms, jax.tree.map(jnp.asarray, extras))
+    u = a[:, np.asarray(params.cavs)] if params.cavs else a[:, params.cav]
+    return Trajectory(s, v, a, u, reward, terms, jax.tree.map(jnp.asarray, extras))
 
 
 def score(S, V, extras, errors, overridden, params) -> dict:
@@ -200,9 +220,15 @@ def score(S, V, extras, errors, overridden, params) -> dict:
     ``steps`` (the episode's length) and ``si_mse``: the identification's mean squared
     one-step error (m^2/s^4) at the positions the layer reads, over the steps where the
     driver there drove itself (``overridden`` (T, n) bool: a scenario's override there)."""
-    m = metrics(trajectory(S, V, extras, params), params)
+    traj = trajectory(S, V, extras, params)
+    if params.cavs:  # several CAVs: jaxplatoon.multi.evaluate's metrics
+        from jaxplatoon.multi.evaluate import metrics as multi_metrics
+
+        m = multi_metrics(traj, params)
+    else:
+        m = metrics(traj, params)
     out = {k: np.asarray(x).tolist() for k, x in m.items()}
-    pos = list(si.positions(params.n, params.cav))
+    pos = list(_positions(params))
     own = ~np.asarray(overridden, bool)[: len(errors)][:, pos]
     err = np.asarray(errors).reshape(len(errors), len(pos))
     out.update(steps=int(len(S) - 1), si_mse=float(err[own].mean()) if own.any() else 0.0)

@@ -19,10 +19,11 @@ import json
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxplatoon import collisions
-from jaxplatoon.barriers import barrier
+from jaxplatoon.barriers import barrier_values
 from jaxplatoon.io import atomic_write, atomic_write_text, format_cell, markdown_table
 from jaxplatoon.sumo import drive
 from jaxplatoon.sumo.world import sumo_version
@@ -46,41 +47,45 @@ def compare_worlds(agent, platoon, scenario, drivers, key, seed=0, step_method="
         m = drive.score(s, v, e, r, overrides[0], params)
         out[world] = {"s": s, "v": v, "extras": e, "metrics": m}
     out["sumo"]["metrics"]["sumo_reported"] = [
-        {"step": t, "collider": collisions.vehicle_name(a, platoon.cav),
-         "victim": collisions.vehicle_name(b, platoon.cav)} for t, a, b in reported
+        {"step": t, "collider": collisions.vehicle_name(a, platoon.cavs or platoon.cav),
+         "victim": collisions.vehicle_name(b, platoon.cavs or platoon.cav)}
+        for t, a, b in reported
     ]  # fmt: skip
     return out
 
 
-def _row(world: str, m: dict, cav: int) -> dict:
+def _row(world: str, m: dict, cav) -> dict:
+    """One world's row; with several CAVs (``cav`` a tuple) the smallest barrier, the
+    steps below 0 summed and the return per CAV averaged over the CAVs."""
     return {
         "world": world,
         "steps": m["steps"],
         "collision": collisions.describe(np.asarray(m["collision_by"]), cav) or "none",
         "min gap (m)": min(m["min_spacing"]),
-        "min h_c (m)": m["min_h_cav"],
-        "h_c < 0 steps": m["steps_h_negative"],
+        "min h_c (m)": float(np.min(m["min_h_cav"])),
+        "h_c < 0 steps": int(np.sum(m["steps_h_negative"])),
         "layer acts": m.get("layer_acts", "-"),
         "SI error (m²/s⁴)": m["si_mse"],
         "string stability": m["string_stability"],
-        "return": m["return"],
+        "return": float(np.mean(m["return"])),
     }
 
 
 def table(result: dict, platoon, drivers: str) -> str:
     """The markdown table of :func:`compare_worlds`'s result."""
     ours = f"ours ({platoon.model.upper()} drivers)"
+    cav = platoon.cavs or platoon.cav
     rows = [
-        _row(ours, result["ours"]["metrics"], platoon.cav),
-        _row(f"SUMO ({drivers} drivers)", result["sumo"]["metrics"], platoon.cav),
+        _row(ours, result["ours"]["metrics"], cav),
+        _row(f"SUMO ({drivers} drivers)", result["sumo"]["metrics"], cav),
     ]
     return markdown_table(COLUMNS, rows, format_cell)
 
 
-def _color(i: int, cav: int) -> str:
-    """The CAV red (C3), the other vehicles the rest of matplotlib's cycle."""
+def _color(i: int, cav) -> str:
+    """The CAV red (C3; every CAV, ``cav`` a tuple), the others the rest of the cycle."""
     others = [c for c in range(10) if c != 3]
-    return "C3" if i == cav else f"C{others[i % len(others)]}"
+    return "C3" if i in np.atleast_1d(cav) else f"C{others[i % len(others)]}"
 
 
 def figure(result: dict, platoon, title: str, path) -> None:
@@ -90,16 +95,19 @@ def figure(result: dict, platoon, title: str, path) -> None:
     plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     params = drive.scenario_params(platoon, "training")
-    h_cav = jax.vmap(barrier(params).h_cav, in_axes=(0, 0, None))
+    h_cav = jax.vmap(lambda s, v: barrier_values(s, v, params)[0])  # every CAV's
+    cav = platoon.cavs or platoon.cav
     for world, style in (("sumo", "-"), ("ours", "--")):
         ep = result[world]
         t = np.arange(len(ep["s"])) * platoon.dt
         for i in range(1, platoon.n):
-            label = f"{collisions.vehicle_name(i, platoon.cav)} ({world})"
-            axes[0].plot(t, ep["s"][:, i], style, color=_color(i, platoon.cav), label=label, lw=1)
+            label = f"{collisions.vehicle_name(i, cav)} ({world})"
+            axes[0].plot(t, ep["s"][:, i], style, color=_color(i, cav), label=label, lw=1)
         for i in range(platoon.n):
-            axes[1].plot(t, ep["v"][:, i], style, color=_color(i, platoon.cav), lw=1)
-        axes[2].plot(t, np.asarray(h_cav(ep["s"], ep["v"], params)), style, color="C3", label=world)
+            axes[1].plot(t, ep["v"][:, i], style, color=_color(i, cav), lw=1)
+        h = np.asarray(h_cav(jnp.asarray(ep["s"]), jnp.asarray(ep["v"])))
+        for j, column in enumerate(h.reshape(len(t), -1).T):
+            axes[2].plot(t, column, style, color="C3", label=None if j else world)
     axes[0].set_ylabel("gap (m)")
     axes[1].set_ylabel("speed (m/s)")
     axes[2].set_ylabel("CAV barrier h_c (m)")
