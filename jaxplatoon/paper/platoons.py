@@ -104,21 +104,42 @@ def run(base: TrainConfig, seeds: int, train, s: Settings, report) -> dict:
 
 
 def reading(rows: dict) -> dict:
-    """Per CAV set and learner: collisions over the seeds' training episodes and cases,
-    the mean return, and whether it collides less than the all-human platoon."""
+    """Per CAV set and controller: collisions over the seeds' training episodes and case
+    episodes (and how many case episodes there were), the mean return and string
+    stability."""
     out = {}
     for name, r in rows.items():
-        human = r["learners"]["all_human"]
         out[name] = {
             learner: {
                 "collision_rate": float(np.mean(x["collision"])),
                 "case_collisions": int(sum(sum(v) for v in x["cases"].values())),
+                "case_episodes": int(sum(len(v) for v in x["cases"].values())),
                 "return": float(np.mean(x["return"])),
-                "fewer_collisions_than_all_human": float(np.mean(x["collision"]))
-                < float(np.mean(human["collision"])),
+                "string_stability": float(np.mean(x["string_stability"])),
             }
             for learner, x in r["learners"].items()
         }
+    return out
+
+
+def words(doc: dict) -> list[str]:
+    """:func:`reading` in sentences, one per CAV set: each trained controller's collisions
+    in the training episodes and the cases, and its string stability, beside the
+    all-human platoon's."""
+    out = []
+    for name, r in doc["reading"].items():
+        human = r["all_human"]
+        parts = [
+            f"{learner} collides in {x['collision_rate']:.1%} of the training episodes and "
+            f"{x['case_collisions']} of {x['case_episodes']} case episodes, string stability "
+            f"{x['string_stability']:.3f}"
+            for learner, x in r.items() if learner != "all_human"
+        ]  # fmt: skip
+        out.append(
+            f"- CAVs {name}: " + "; ".join(parts) + f" (all-human: {human['collision_rate']:.1%}"
+            f", {human['case_collisions']} of {human['case_episodes']}, "
+            f"{human['string_stability']:.3f})."
+        )
     return out
 
 
@@ -143,17 +164,6 @@ def section(doc: dict | None) -> list[str]:
     """The report's "Several CAVs in longer platoons" section (empty without it)."""
     if doc is None:
         return []
-    words = []
-    for name, r in doc["reading"].items():
-        for learner, x in r.items():
-            if learner != "all_human":
-                than = "fewer" if x["fewer_collisions_than_all_human"] else "no fewer"
-                words.append(
-                    f"- CAVs {name}: {learner} collides in {x['collision_rate']:.1%} of the "
-                    f"training episodes ({than} than the all-human platoon's "
-                    f"{r['all_human']['collision_rate']:.1%}) and in {x['case_collisions']} "
-                    "case episodes over the seeds."
-                )
     ran = f" Run on {doc['machine']}." if "machine" in doc else ""
     return [
         "## Several CAVs in longer platoons",
@@ -169,14 +179,25 @@ def section(doc: dict | None) -> list[str]:
         "",
         table(doc),
         "",
-        *words,
+        "String stability is the tail's speed-deviation energy over the largest of the "
+        "vehicles ahead of the first CAV (below 1: a disturbance shrinks down the platoon); "
+        "the return per CAV is over each CAV's own sub-platoon, so it compares controllers "
+        "within a CAV set, not across sets.",
+        "",
+        *words(doc),
         "",
     ]
 
 
+def _case_share(x: dict) -> np.ndarray:
+    """Per seed: the share of the case episodes with a collision."""
+    return np.mean(np.asarray(list(x["cases"].values()), np.float64), axis=0)
+
+
 def figure(doc: dict, path) -> None:
-    """Per controller, the return per CAV and the collision rate on the training scenario
-    against the number of CAVs (mean and 95 % interval over seeds)."""
+    """Per controller, against the number of CAVs: the share of case episodes with a
+    collision and string stability on the training scenario (mean and 95 % interval over
+    seeds). The return per CAV is left out: it is over each CAV's own sub-platoon."""
     from jaxplatoon.analysis import mean_ci
     from jaxplatoon.figures import pyplot, save_figure
 
@@ -185,11 +206,13 @@ def figure(doc: dict, path) -> None:
     rows = list(doc["rows"].values())
     x = [len(r["cavs"]) for r in rows]
     for name in rows[0]["learners"]:
-        for ax, key in zip(axes, ("return", "collision"), strict=True):
-            m, h = zip(*(mean_ci(r["learners"][name][key]) for r in rows), strict=True)
+        series = ([_case_share(r["learners"][name]) for r in rows],
+                  [r["learners"][name]["string_stability"] for r in rows])  # fmt: skip
+        for ax, values in zip(axes, series, strict=True):
+            m, h = zip(*(mean_ci(v) for v in values), strict=True)
             ax.errorbar(x, m, yerr=np.nan_to_num(h), marker="o", capsize=3, label=name)
-    axes[0].set_ylabel("return per CAV (training scenario)")
-    axes[1].set_ylabel("share of episodes with a collision")
+    axes[0].set_ylabel("case episodes with a collision")
+    axes[1].set_ylabel("string stability (training scenario)")
     for ax in axes:
         ax.set_xlabel(f"CAVs in a {rows[0]['n']}-vehicle platoon")
         ax.set_xticks(x)
