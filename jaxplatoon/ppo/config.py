@@ -48,6 +48,17 @@ MULTI_CONTROLLERS = ("ppo", "safe_rl", "safe_rl_si")
 MULTI_COUPLINGS = ("consistent", "authors", "mean_penalty", "reward_penalty")
 
 
+def _check_several_cavs(cfg) -> None:
+    """The multi-agent fields, and with several CAVs what :mod:`jaxplatoon.multi` trains."""
+    require(cfg.critic in CRITICS, cfg, "critic", f"one of {CRITICS}")
+    require(cfg.cav_reward in CAV_REWARDS, cfg, "cav_reward", f"one of {CAV_REWARDS}")
+    if cfg.platoon.cavs:
+        require(cfg.controller in MULTI_CONTROLLERS, cfg, "controller",
+                f"one of {MULTI_CONTROLLERS} with several CAVs")  # fmt: skip
+        require(cfg.coupling in MULTI_COUPLINGS, cfg, "coupling",
+                f"one of {MULTI_COUPLINGS} with several CAVs")  # fmt: skip
+
+
 def _finite(x) -> bool:
     return isinstance(x, int | float) and math.isfinite(x)
 
@@ -124,13 +135,7 @@ class TrainConfig:
         def need(ok, name, allowed):
             require(ok, self, name, allowed)
 
-        need(self.critic in CRITICS, "critic", f"one of {CRITICS}")
-        need(self.cav_reward in CAV_REWARDS, "cav_reward", f"one of {CAV_REWARDS}")
-        if self.platoon.cavs:  # several CAVs: what jaxplatoon.multi trains
-            need(self.controller in MULTI_CONTROLLERS, "controller",
-                 f"one of {MULTI_CONTROLLERS} with several CAVs")  # fmt: skip
-            need(self.coupling in MULTI_COUPLINGS, "coupling",
-                 f"one of {MULTI_COUPLINGS} with several CAVs")  # fmt: skip
+        _check_several_cavs(self)
 
         # a shield is a trained controller's config, evaluated behind the layer
         known = (*LEARNING_CONTROLLERS, *SHIELDS)
