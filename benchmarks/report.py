@@ -19,7 +19,8 @@ matrix-multiply rate:
 - Seeds: training steps per second of ppo and safe_rl (paper preset, IPM) with 1 to 64
   seeds vmapped, measured here, each as a ratio to 1 seed in the same run.
 
-Run: ``python benchmarks/report.py`` (the last step of ``make bench``).
+Run: ``python benchmarks/report.py`` (the last step of ``make bench``); with
+``--tables-only`` it keeps the measured part and reads the tables again.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ TABLES = (
     "compile_profile",
     "sumo_bridge",
     "platoon_scale",
+    "multi_guarantee",
 )
 
 
@@ -221,7 +223,33 @@ def scaling_figures() -> list[str]:
     return names
 
 
+def tables() -> list[str]:
+    """Every benchmark table of :data:`TABLES` that exists, as the report's sections."""
+    lines = []
+    for name in TABLES:
+        path = RESULTS / f"{name}.md"
+        if path.exists():
+            text = path.read_text().strip().splitlines()
+            lines += ["", "## " + text[0].lstrip("# "), *text[1:]]
+    return lines
+
+
+def refresh_tables() -> None:
+    """``--tables-only``: the report's measured part kept as it is, its tables read again
+    (after one benchmark ran alone)."""
+    old = (RESULTS / "REPORT.md").read_text().splitlines()
+    new = tables()
+    heads = {line for line in new if line.startswith("## ")}
+    cut = next((i for i, line in enumerate(old) if line in heads), len(old))
+    atomic_write_text(RESULTS / "REPORT.md", "\n".join(old[: max(cut - 1, 0)] + new) + "\n")
+    print(f"wrote {RESULTS / 'REPORT.md'} (tables only)")
+
+
 def main():
+    import sys
+
+    if "--tables-only" in sys.argv[1:]:
+        return refresh_tables()
     meta = machine()
     peak = matmul_peak()
     print(f"matmul peak {peak:.1f} GFLOP/s", flush=True)
@@ -297,12 +325,7 @@ def main():
         "",
     ]
     lines += [f"![{n}]({n})" for n in figures]
-    for name in TABLES:
-        path = RESULTS / f"{name}.md"
-        if path.exists():
-            text = path.read_text().strip().splitlines()
-            lines += ["", "## " + text[0].lstrip("# "), *text[1:]]
-    atomic_write_text(RESULTS / "REPORT.md", "\n".join(lines) + "\n")
+    atomic_write_text(RESULTS / "REPORT.md", "\n".join(lines + tables()) + "\n")
     (RESULTS / "flops.json").write_text(
         json.dumps(
             {"machine": meta, "matmul_peak_gflop_per_s": peak, "rows": rows, "seeds": seeds},

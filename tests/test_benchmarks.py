@@ -17,6 +17,8 @@ report = importlib.import_module("report")  # an import error fails here, never 
 update_profile = importlib.import_module("update_profile")
 compile_profile = importlib.import_module("compile_profile")
 bitwise_digests = importlib.import_module("bitwise_digests")
+importlib.import_module("platoon_scale")
+importlib.import_module("multi_guarantee")
 
 TINY = TrainConfig(num_envs=4, num_steps=8, total_timesteps=64, update_epochs=1, num_minibatches=2)
 
@@ -76,3 +78,20 @@ def test_digest_differences_are_measured_per_kind_of_leaf():
     d = bitwise_digests.difference(b, a)
     assert d["max_abs"] == 0.5 and d["max_rel"] == 0.25 and d["discrete_differ"] == 0.25
     assert np.isnan(bitwise_digests.difference(a[:1], a)["max_abs"])  # another structure
+
+
+def test_the_report_refreshes_its_tables_and_keeps_its_measured_part(tmp_path, monkeypatch):
+    """``report.py --tables-only``: the part above the tables stays, each table is read
+    again from its benchmark's file (a table that changed is the new one)."""
+    (tmp_path / "env_throughput.md").write_text("# env_throughput\n\nold\n")
+    (tmp_path / "REPORT.md").write_text(
+        "# Benchmark report\n\nmeasured\n\n## env_throughput\n\nold\n"
+    )
+    (tmp_path / "env_throughput.md").write_text("# env_throughput\n\nnew\n")
+    (tmp_path / "platoon_scale.md").write_text("# platoon_scale\n\nrows\n")
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    report.refresh_tables()
+    text = (tmp_path / "REPORT.md").read_text()
+    assert text.startswith("# Benchmark report\n\nmeasured\n\n## env_throughput\n\nnew")
+    assert "old" not in text and text.count("## env_throughput") == 1
+    assert text.rstrip().endswith("## platoon_scale\n\nrows")
