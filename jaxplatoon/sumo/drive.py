@@ -112,11 +112,6 @@ def _positions(params) -> tuple[int, ...]:
     return si.positions(params.n, params.cavs or params.cav)
 
 
-def _cav_index(platoon):
-    """The CAVs' indices into a vehicle axis: an int for one, a list for several."""
-    return list(platoon.cavs) if platoon.cavs else platoon.cav
-
-
 @jax.jit
 def _ours(state, u, key, params):
     nxt, a = env.transition(state, u, env.head_acceleration(key, params), params)
@@ -175,7 +170,7 @@ def run_sumo(agent, params, platoon, drivers, v_head, overrides, seed=0, step_me
     eq = env.equilibrium(params)
     driven = np.zeros(platoon.n, bool)
     driven[0] = True
-    driven[_cav_index(platoon)] = agent.drives
+    driven[env.cav_index(params)] = agent.drives
     lo, hi = float(params.a_min), float(params.a_max)
     dt = float(params.dt)
     with SumoWorld(platoon, drivers, eq.s, eq.v, driven, step_method, seed) as world:
@@ -184,7 +179,7 @@ def run_sumo(agent, params, platoon, drivers, v_head, overrides, seed=0, step_me
             target = np.full(platoon.n, np.nan)
             target[0] = v_head[t + 1]
             if agent.drives:
-                cav = _cav_index(platoon)
+                cav = env.cav_index(params)
                 target[cav] = v[cav] + dt * np.clip(u, lo, hi)
             mask, value = overrides[0][t], overrides[1][t]
             for i in np.flatnonzero(mask[1:]) + 1:
@@ -211,8 +206,8 @@ def trajectory(S, V, extras, params) -> Trajectory:
         )
     terms = dict(terms, collision=jnp.where(collided, -params.reward.collision_penalty, 0.0))
     reward = terms["stability"] + terms["efficiency"] + terms["safety"] + terms["collision"]
-    u = a[:, np.asarray(params.cavs)] if params.cavs else a[:, params.cav]
-    return Trajectory(s, v, a, u, reward, terms, jax.tree.map(jnp.asarray, extras))
+    return Trajectory(s, v, a, a[:, env.cav_index(params)], reward, terms,
+                      jax.tree.map(jnp.asarray, extras))  # fmt: skip
 
 
 def score(S, V, extras, errors, overridden, params) -> dict:
