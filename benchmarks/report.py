@@ -49,6 +49,7 @@ TABLES = (
     "sumo_bridge",
     "platoon_scale",
     "multi_guarantee",
+    "cooperation",
 )
 
 

@@ -19,6 +19,7 @@ compile_profile = importlib.import_module("compile_profile")
 bitwise_digests = importlib.import_module("bitwise_digests")
 importlib.import_module("platoon_scale")
 importlib.import_module("multi_guarantee")
+importlib.import_module("cooperation")
 
 TINY = TrainConfig(num_envs=4, num_steps=8, total_timesteps=64, update_epochs=1, num_minibatches=2)
 
