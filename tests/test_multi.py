@@ -405,3 +405,36 @@ def test_the_gymnasium_adapters_take_one_action_per_cav():
     f_hat = env.true_accelerations(state, p)
     want, _ = layer.cav_actions(ACTIONS["exact"], theta, u_rl, state, f_hat, p)
     np.testing.assert_allclose(shielded.unwrapped._last_u, want, rtol=1e-6)  # noqa: SLF001
+
+
+def test_the_falsifier_searches_a_platoon_of_several_cavs():
+    """The falsifier's random search over every driver's override (the CAVs' leaders
+    within b_lead) and every CAV's command, 512 episodes of 100 steps: without a layer it
+    drives some CAV's barrier below 0; with every CAV's robust layer the worst it finds is
+    still inside, and the minimum-norm search finds the smallest braking of the driver
+    ahead of CAV 5 that runs car-following CAVs into a collision."""
+    from jaxplatoon.falsify.min_norm import min_norm
+    from jaxplatoon.falsify.search import objectives, problem, random_search
+    from jaxplatoon.falsify.space import SearchSpace
+
+    p = env.make_params(TEN)
+    space = SearchSpace(cav_command=True, lead_accel=(-TEN.b_lead, TEN.a_max), drivers=False)
+    act, theta = ACTIONS["ipm"], layer.initial_theta(p)
+
+    def shielded(base):
+        def policy(key, obs, state, params):
+            u, _ = base(key, obs, state, params)
+            return layer.cav_actions(act, theta, u, state, jnp.zeros(params.n), params)[0], {}
+
+        return policy
+
+    worst = {}
+    for name, controller in (("none", lambda base: base), ("robust", shielded)):
+        prob = problem(controller, p, TEN, space, steps=100)
+        found = random_search(prob, jax.random.key(0), objectives(prob)["h_cav"], 512, 256)
+        worst[name] = float(found.value)
+    assert worst["none"] < 0.0 <= worst["robust"] + 1e-3, worst
+    prob = problem(car_following, p, TEN, SearchSpace(drivers=False), steps=100)
+    hit = min_norm(prob, jax.random.key(0), vehicles=(4,), norms=("linf",), radii=4, rounds=1,
+                   budget=32)[4]["linf"]  # fmt: skip
+    assert hit is not None and 0.0 < hit.norm <= 6.0

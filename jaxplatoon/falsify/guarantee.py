@@ -12,7 +12,7 @@ import numpy as np
 from jaxplatoon import env as env_lib
 from jaxplatoon.barriers import barrier
 from jaxplatoon.collisions import KINDS, first_collision, kinds
-from jaxplatoon.config import PlatoonConfig
+from jaxplatoon.config import PlatoonConfig, require_one_cav
 from jaxplatoon.falsify.search import (
     Problem,
     _es_sample,
@@ -227,6 +227,7 @@ def guarantee(
     ``split`` (default: where there are several devices and they divide ``batch``) splits
     each generation's episodes over every device.
     """
+    require_one_cav(platoon, "falsify.guarantee (several CAVs: jaxplatoon.multi.guarantee)")
     if episodes < 1 or batch < 1 or generations < 1:
         raise ValueError("guarantee: episodes, batch and generations must be >= 1")
     devices = jax.device_count()

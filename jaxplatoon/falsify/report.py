@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxplatoon.config import require_one_cav
 from jaxplatoon.falsify.min_norm import min_norm
 from jaxplatoon.falsify.search import SEARCHERS, Problem, objectives, worst_case
 from jaxplatoon.falsify.space import NORMS, Task, _part, decode, norms_of, overrides, task
@@ -154,6 +155,7 @@ def falsify(
     minimum-norm collisions per disturbed vehicle (:func:`min_norm`, overrides lasting
     ``min_norm_window_s``, nominal drivers and initial state). Returns ``(result, traces)``:
     the JSON-ready report and the trace of the worst ``h_c`` case."""
+    require_one_cav(prob.platoon, "the falsifier's report")
     t0 = time.perf_counter()
     k_worst, k_norm = jax.random.split(key)
     worst = worst_case(prob, k_worst, budget, searchers, report)

@@ -16,7 +16,7 @@ import numpy as np
 import optax
 
 from jaxplatoon import env as env_lib
-from jaxplatoon.config import PlatoonConfig, require_one_cav
+from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.falsify.space import (
     Layout,
     SearchSpace,
@@ -115,8 +115,6 @@ def problem(
     ``controller`` takes the command profile's policy first: ``controller(base)`` or
     ``controller(base, args)``, e.g. ``lambda base: safe_policy(base)``."""
     from jaxplatoon.controllers import as_policy
-
-    require_one_cav(platoon, "falsify")
 
     if np.ndim(params.dt) != 0:
         raise ValueError("falsify takes one platoon's EnvParams (no batch axis)")

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxplatoon import env as env_lib
-from jaxplatoon.barriers import barrier
+from jaxplatoon.barriers import barrier, barrier_values
 from jaxplatoon.config import PlatoonConfig
 from jaxplatoon.scenarios import Profile
 
@@ -87,12 +87,16 @@ def layout(space: SearchSpace, params: env_lib.EnvParams, platoon: PlatoonConfig
     ``ds`` (n - 1), ``dv`` (n), ``drivers`` (3 x HDVs, in [0, 1] of their ranges) and
     ``command`` (K) where the space has them."""
     n, c, dt = params.n, params.cav, float(params.dt)
-    vehicles = tuple(i for i in range(n) if i != c) if space.vehicles is None else space.vehicles
-    bad = [i for i in vehicles if not (0 <= i < n) or i == c]
+    cavs = params.cavs or (c,)  # several CAVs: every one of them, and every one's leader
+    vehicles = (
+        tuple(i for i in range(n) if i not in cavs) if space.vehicles is None else space.vehicles
+    )
+    bad = [i for i in vehicles if not (0 <= i < n) or i in cavs]
     if bad or len(set(vehicles)) != len(vehicles) or not vehicles:
+        what = f"the CAV ({c})" if not params.cavs else f"the CAVs {params.cavs}"
         raise ValueError(
-            f"SearchSpace.vehicles must be distinct vehicles in 0..{n - 1} other than the CAV "
-            f"({c}), got {space.vehicles}"
+            f"SearchSpace.vehicles must be distinct vehicles in 0..{n - 1} other than {what}, "
+            f"got {space.vehicles}"
         )
     if space.drivers and platoon.model != "ovm":
         raise ValueError("SearchSpace.drivers searches OVM parameters; the platoon uses IDM")
@@ -100,16 +104,17 @@ def layout(space: SearchSpace, params: env_lib.EnvParams, platoon: PlatoonConfig
     window = params.episode_steps * dt if space.window_s is None else space.window_s
     K = max(1, math.ceil(round(window / dt) / seg))
     lead = space.accel if space.lead_accel is None else space.lead_accel
-    bounds = np.asarray([lead if i == c - 1 else space.accel for i in vehicles], np.float32)
+    leaders = {k - 1 for k in cavs}
+    bounds = np.asarray([lead if i in leaders else space.accel for i in vehicles], np.float32)
     pieces = [("accel", len(vehicles) * K, *np.repeat(bounds, K, axis=0).T)]
     if space.init_spacing > 0:
         pieces.append(("ds", n - 1, -space.init_spacing, space.init_spacing))
     if space.init_speed > 0:
         pieces.append(("dv", n, -space.init_speed, space.init_speed))
     if space.drivers:
-        pieces.append(("drivers", 3 * (n - 2), 0.0, 1.0))
-    if space.cav_command:
-        pieces.append(("command", K, float(params.a_min), float(params.a_max)))
+        pieces.append(("drivers", 3 * (n - 1 - len(cavs)), 0.0, 1.0))
+    if space.cav_command:  # each CAV's profile in turn
+        pieces.append(("command", K * len(cavs), float(params.a_min), float(params.a_max)))
     parts, lo, hi, at = {}, [], [], 0
     for name, size, a, b in pieces:
         parts[name] = (at, at + size)
@@ -208,8 +213,10 @@ def _nominal_fraction(platoon):
 
 
 def decode(lay: Layout, z, t: Task, params: env_lib.EnvParams, platoon: PlatoonConfig):
-    """``(params, initial state, command (K,) or None)`` of the point ``z`` under ``t``."""
+    """``(params, initial state, command (K,) or None)`` of the point ``z`` under ``t``
+    (several CAVs: the command (K, k))."""
     n, c = params.n, params.cav
+    cavs = params.cavs or (c,)
     values = jnp.zeros((n, lay.segments), jnp.float32)
     values = values.at[jnp.asarray(lay.vehicles)].set(overrides(lay, z, t))
     on = jnp.zeros((n,), bool).at[jnp.asarray(lay.vehicles)].set(t.vehicles)
@@ -223,8 +230,9 @@ def decode(lay: Layout, z, t: Task, params: env_lib.EnvParams, platoon: PlatoonC
     frac = _part(lay, z, "drivers")
     if frac is not None:
         nominal = jnp.asarray(_nominal_fraction(platoon))[:, None]
-        frac = jnp.where(t.perturb, frac.reshape(3, n - 2), nominal)
-        hdv = jnp.asarray([i for i in range(1, n) if i != c])
+        hdv = [i for i in range(1, n) if i not in cavs]
+        frac = jnp.where(t.perturb, frac.reshape(3, len(hdv)), nominal)
+        hdv = jnp.asarray(hdv)
         r = platoon.heterogeneity
         cf = params.cf
         fields = {}
@@ -233,12 +241,15 @@ def decode(lay: Layout, z, t: Task, params: env_lib.EnvParams, platoon: PlatoonC
             fields[name] = getattr(cf, name).at[hdv].set(lo + (hi - lo) * frac[j])
         p = p.replace(cf=cf.replace(**fields))
     command = _part(lay, z, "command")
+    if command is not None and params.cavs:
+        command = command.reshape(len(cavs), lay.segments).T
     return p, state, command
 
 
 def series(traj, params) -> tuple[jax.Array, jax.Array]:
-    """Per step after the first, up to the first collision: ``h_c`` (T,) and every spacing
-    (T, n) (entry 0 unused), +inf after the state where some spacing first reached 0.
+    """Per step after the first, up to the first collision: ``h_c`` (T,) (with several CAVs
+    the smallest of theirs) and every spacing (T, n) (entry 0 unused), +inf after the
+    state where some spacing first reached 0.
 
     The episode ends at a collision, as in :func:`jaxplatoon.env.step`: what the
     simulator does after it (vehicles passing through each other) is no disturbance's
@@ -246,7 +257,10 @@ def series(traj, params) -> tuple[jax.Array, jax.Array]:
     s, v = traj.s[1:], traj.v[1:]
     hit = jnp.any(s[:, 1:] <= 0.0, axis=-1)
     after = jnp.cumsum(hit) - hit > 0  # a collision at an earlier step
-    h_c = jax.vmap(barrier(params).h_cav, in_axes=(0, 0, None))(s, v, params)
+    if params.cavs:  # the smallest of every CAV's barrier
+        h_c = jnp.min(jax.vmap(lambda s, v: barrier_values(s, v, params)[0])(s, v), axis=-1)
+    else:
+        h_c = jax.vmap(barrier(params).h_cav, in_axes=(0, 0, None))(s, v, params)
     h = jnp.where(after, jnp.inf, h_c)
     return h, jnp.where(after[:, None], jnp.inf, s)
 
