@@ -479,7 +479,7 @@ def _sumo_stage(out: Path, rc: ReproduceConfig, report) -> dict:
 def _platoons_stage(out: Path, rc: ReproduceConfig, report) -> dict:
     """ "Several CAVs in longer platoons" (:func:`jaxplatoon.paper.platoons.run`)."""
     train = _stage_trainer(out, rc, report)
-    doc = platoons.run(rc.train, rc.seeds, train, rc.platoons, report)
+    doc = platoons.run(rc.train, rc.seeds, train, rc.platoons, report, _min_norm_settings(rc))
     doc["machine"] = _machine()
     return doc
 

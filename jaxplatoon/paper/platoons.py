@@ -37,9 +37,10 @@ class Settings:
     cav_sets: tuple = CAV_SETS
     learners: tuple = LEARNERS
     episodes: int = 64
+    min_norm_steps: int = 400  # steps of a minimum-norm search's episodes
 
 
-SMOKE = Settings(cav_sets=((2, 5),), learners=("safe_rl_si",), episodes=4)
+SMOKE = Settings(cav_sets=((2, 5),), learners=("safe_rl_si",), episodes=4, min_norm_steps=120)
 
 
 def label(cavs: tuple) -> str:
@@ -84,9 +85,48 @@ def score_seeds(config: TrainConfig | None, runner, platoon, seeds: int, episode
     }
 
 
-def run(base: TrainConfig, seeds: int, train, s: Settings, report) -> dict:
+def leaders(platoon) -> tuple[int, ...]:
+    """The drivers directly ahead of a CAV (the head too), the minimum-norm search's."""
+    cavs = platoon.cav_positions
+    return tuple(sorted({c - 1 for c in cavs} - set(cavs)))
+
+
+def min_norms(config: TrainConfig | None, runner, platoon, seeds: int, search, steps: int):
+    """Per seed, the smallest L-infinity braking or acceleration profile of any driver
+    ahead of a CAV that ends in a collision (:func:`jaxplatoon.falsify.min_norm`, nominal
+    drivers, ``search`` its radii, rounds and budget): ``{driver: [norm or None per
+    seed]}``, None where none collides within the bounds."""
+    from jaxplatoon import env, falsify
+    from jaxplatoon.collisions import vehicle_name
+    from jaxplatoon.ppo.policy import PolicyParts
+
+    base = env.make_params(platoon)
+    space = falsify.SearchSpace(window_s=falsify.MIN_NORM_WINDOW_S)
+    if config is None:
+        prob = falsify.problem(car_following, base, platoon, space, steps)
+    else:
+        prob = falsify.problem(
+            lambda parts: _policy(config, parts), base, platoon, space, steps,
+            args=PolicyParts(runner.agent, runner.si_state), members=seeds,
+        )  # fmt: skip
+    vehicles = leaders(platoon)
+    found = falsify.min_norm(
+        prob, jax.random.key(17), vehicles=vehicles, norms=("linf",), radii=search.radii,
+        rounds=search.rounds, budget=search.budget,
+    )  # fmt: skip
+    found = [found] * seeds if config is None else found
+    name = platoon.cavs or platoon.cav
+    return {
+        vehicle_name(v, name): [None if f[v]["linf"] is None else round(f[v]["linf"].norm, 4)
+                                for f in found]
+        for v in vehicles
+    }  # fmt: skip
+
+
+def run(base: TrainConfig, seeds: int, train, s: Settings, report, search=None) -> dict:
     """Train (``train(config, run_name) -> (runner, metrics)``, reusing complete runs) and
-    score every learner of every CAV set, and the all-human platoon; returns
+    score every learner of every CAV set, and the all-human platoon, with the
+    minimum-norm collisions where ``search`` (radii, rounds, budget) is given; returns
     ``metrics["platoons"]``."""
     rows = {}
     for cavs in s.cav_sets:
@@ -94,11 +134,18 @@ def run(base: TrainConfig, seeds: int, train, s: Settings, report) -> dict:
         share = f"{len(cavs)} of {s.n}"
         report(f"[platoons] CAVs {label(cavs)} ({share}): all-human, {', '.join(s.learners)}")
         row = {"all_human": score_seeds(None, None, platoon, seeds, s.episodes)}
+        runs = {"all_human": (None, None)}
         for learner in s.learners:
             cfg = base.replace(controller=learner, platoon=platoon)
             runner, metrics = train(cfg, f"platoons/{learner}_cavs{label(cavs)}")
             row[learner] = score_seeds(cfg, runner, platoon, seeds, s.episodes)
             row[learner]["wall_s"] = metrics.get("wall_s")
+            runs[learner] = (cfg, runner)
+        if search is not None:
+            report(f"[platoons] CAVs {label(cavs)}: minimum-norm collisions")
+            for name, (cfg, runner) in runs.items():
+                row[name]["min_norm"] = min_norms(cfg, runner, platoon, seeds, search,
+                                                  s.min_norm_steps)  # fmt: skip
         rows[label(cavs)] = {"cavs": list(cavs), "n": s.n, "learners": row}
     return {"rows": rows, "seeds": seeds, "episodes": s.episodes, "reading": reading(rows)}
 
@@ -147,7 +194,8 @@ def table(doc: dict) -> str:
     """Per CAV set and controller: return per CAV, collision rate (CAV at fault, a CAV
     rear-ended), string stability, the cases' collisions, min h_c; means ± 95 % over seeds."""
     head = ["CAVs (share)", "controller", "return per CAV", "collision rate", "CAV at fault",
-            "CAV rear-ended", "string stability", "cases collide", "min h_c"]  # fmt: skip
+            "CAV rear-ended", "string stability", "cases collide", "min h_c",
+            "min-norm collision (L-inf)"]  # fmt: skip
     body = []
     for name, r in doc["rows"].items():
         share = f"{name} ({len(r['cavs'])}/{r['n']})"
@@ -156,8 +204,21 @@ def table(doc: dict) -> str:
             body.append([share, learner, fmt_ci(x["return"]), fmt_ci(x["collision"]),
                          fmt_ci(x["cav_at_fault_rate"]), fmt_ci(x["cav_rear_ended_rate"]),
                          fmt_ci(x["string_stability"]), f"{cases}",
-                         f"{min(x['min_h_cav']):.3f}"])  # fmt: skip
+                         f"{min(x['min_h_cav']):.3f}", _min_norm_cell(x)])  # fmt: skip
     return markdown_table(head, body)
+
+
+def _min_norm_cell(x: dict) -> str:
+    """Per seed the smallest colliding braking of any driver ahead of a CAV: mean ± 95 %
+    over the seeds where one was found, and how many found none (``-``: not searched)."""
+    if "min_norm" not in x:
+        return "-"
+    per_seed = [min((v for v in vals if v is not None), default=None)
+                for vals in zip(*x["min_norm"].values(), strict=True)]  # fmt: skip
+    found = [v for v in per_seed if v is not None]
+    none = len(per_seed) - len(found)
+    text = fmt_ci(found) if found else "none found"
+    return text + (f" ({none} seeds none)" if found and none else "")
 
 
 def section(doc: dict | None) -> list[str]:
