@@ -37,7 +37,7 @@ class Settings:
     cav_sets: tuple = CAV_SETS
     learners: tuple = LEARNERS
     episodes: int = 64
-    min_norm_steps: int = 200  # steps of a minimum-norm search's episodes (20 s: the 8-s window and after)
+    min_norm_steps: int = 200  # a minimum-norm search's episodes: the 8-s window, 12 s after
 
 
 SMOKE = Settings(cav_sets=((2, 5),), learners=("safe_rl_si",), episodes=4, min_norm_steps=120)
