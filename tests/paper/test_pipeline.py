@@ -278,7 +278,8 @@ def test_sumo_stage_is_in_the_smoke_reproduction(smoke):
 @SMOKE_LIMIT
 def test_platoons_stage_is_in_the_smoke_reproduction(smoke):
     """ "Several CAVs in longer platoons" at the smoke budget: the trained CAVs and the
-    all-human platoon scored per seed, the section with its table and its figure."""
+    all-human platoon scored per seed (with their minimum-norm collisions), the section
+    with its table and its figure."""
     out, rc, metrics, _ = smoke
     doc, text = metrics["platoons"], (out / "REPORT.md").read_text()
     assert (
@@ -291,4 +292,10 @@ def test_platoons_stage_is_in_the_smoke_reproduction(smoke):
     scored = row["learners"]["safe_rl_si"]
     assert len(scored["return"]) == len(scored["collision"]) == rc.seeds
     assert "HDV 4 brakes ahead of CAV 5" in scored["cases"]
+    # the minimum-norm collisions of the drivers ahead of a CAV, per seed
+    for x in row["learners"].values():
+        assert set(x["min_norm"]) == {"HDV 1", "HDV 4"}
+        assert all(len(v) == rc.seeds for v in x["min_norm"].values())
+        assert all(n is None or 0 < n <= 6.0 for v in x["min_norm"].values() for n in v)
+    assert "min-norm collision" in text
     assert (out / "runs" / "platoons" / "safe_rl_si_cavs2,5" / "status.json").exists()
