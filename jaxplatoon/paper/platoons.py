@@ -243,7 +243,13 @@ def section(doc: dict | None) -> list[str]:
         "String stability is the tail's speed-deviation energy over the largest of the "
         "vehicles ahead of the first CAV (below 1: a disturbance shrinks down the platoon); "
         "the return per CAV is over each CAV's own sub-platoon, so it compares controllers "
-        "within a CAV set, not across sets.",
+        "within a CAV set, not across sets. The minimum-norm collision is per seed the "
+        "smallest L-infinity override profile (8 s) of any driver directly ahead of a CAV "
+        "that closes any gap from the first CAV back (`falsify.min_norm`, the "
+        "reproduction's search budget; mean over the seeds where one was found): with "
+        "several CAVs such a driver is also the last follower of the CAV ahead, so a gap "
+        "ahead of the CAV it leads may be the one that closes; the column does not say "
+        "whose.",
         "",
         *words(doc),
         "",
