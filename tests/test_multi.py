@@ -277,13 +277,13 @@ def test_cooperating_cavs_read_the_command_of_the_cav_ahead():
 
 def test_one_cav_analyses_refuse_a_platoon_of_several_in_one_line():
     from jaxplatoon.evaluation import evaluate_controllers
-    from jaxplatoon.falsify.search import problem
+    from jaxplatoon.falsify.guarantee import guarantee
     from jaxplatoon.ppo import TrainConfig, trained_policy
 
     p = env.make_params(TEN)
     for call in (
         lambda: evaluate_controllers({}, TEN, jax.random.key(0)),
-        lambda: problem("car_following", p, TEN),
+        lambda: guarantee(p, jax.random.key(0), platoon=TEN),
         lambda: trained_policy(None, TrainConfig(platoon=TEN)),
     ):
         with pytest.raises(ValueError, match=r"one CAV|\(2, 5, 8\)") as err:
