@@ -87,8 +87,9 @@ def cbf_names(n: int, cav) -> tuple:
     CAV's ``h_c<i>``, then every CAV's followers' (:func:`jaxplatoon.barriers.barrier_values`)."""
     if isinstance(cav, int):
         return ("h_c", *(f"h_{j}" for j in range(cav + 1, n)))
-    ends = (*cav[1:], n)
-    followers = [j for c, e in zip(cav, ends, strict=True) for j in range(c + 1, e)]
+    from jaxplatoon.config import sub_platoon_spans
+
+    followers = [j for first, e in sub_platoon_spans(n, cav) for j in range(first + 2, e)]
     return (*(f"h_c{c}" for c in cav), *(f"h_{j}" for j in followers))
 
 

@@ -282,10 +282,16 @@ class PlatoonConfig:
 
     @property
     def sub_platoons(self) -> tuple[tuple[int, int], ...]:
-        """Per CAV ``(first, end)``: its sub-platoon is vehicles ``first .. end - 1``, its
-        leader ``first`` and the CAV ``first + 1``, its followers up to the next CAV."""
-        c = self.cav_positions
-        return tuple((ci - 1, (c[i + 1] if i + 1 < len(c) else self.n)) for i, ci in enumerate(c))
+        """Per CAV ``(first, end)`` (:func:`sub_platoon_spans`)."""
+        return sub_platoon_spans(self.n, self.cav_positions)
+
+
+def sub_platoon_spans(n: int, cavs: tuple[int, ...]) -> tuple[tuple[int, int], ...]:
+    """Per CAV of ``cavs`` (sorted) in a platoon of ``n``: ``(first, end)``, its sub-platoon
+    the vehicles ``first .. end - 1``: its leader ``first``, the CAV ``first + 1`` and its
+    followers, the HDVs up to the next CAV. The one home of that rule (the views, the
+    identified drivers and the drawn CBFs read it)."""
+    return tuple((c - 1, e) for c, e in zip(cavs, (*cavs[1:], n), strict=True))
 
 
 def _check_cavs(pc: PlatoonConfig) -> None:

@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxplatoon.config import sub_platoon_spans
+
 PAD_GAP = 1000.0  # m, the gap of a padded follower to the vehicle ahead of it
 
 
@@ -40,13 +42,13 @@ class Layout(NamedTuple):
 @cache
 def layout(n: int, cavs: tuple[int, ...]) -> Layout:
     """The views of the CAVs ``cavs`` (sorted) in a platoon of ``n``."""
-    ends = (*cavs[1:], n)
-    size = max(e - c + 1 for c, e in zip(cavs, ends, strict=True))
+    spans = sub_platoon_spans(n, cavs)
+    size = max(e - first for first, e in spans)
     index = np.zeros((len(cavs), size), np.int32)
     valid = np.zeros((len(cavs), size), bool)
-    for k, (c, e) in enumerate(zip(cavs, ends, strict=True)):
-        real = np.arange(c - 1, e)
-        index[k] = c
+    for k, (first, e) in enumerate(spans):
+        real = np.arange(first, e)
+        index[k] = first + 1
         index[k, : real.size] = real
         valid[k, : real.size] = True
     return Layout(index, valid)

@@ -42,14 +42,19 @@ def load_trained(run_dir=None, pretrained=None, shield=None):
     """``(config, policy)`` of a run directory's newest checkpoint or a shipped name; with
     ``shield`` (a :data:`~jaxplatoon.controllers.SHIELDS` name) its actor behind the layer.
     A run of several CAVs gives :func:`jaxplatoon.multi.evaluate.trained_policy`."""
-    from jaxplatoon.ppo.policy import trained_policy
-
     cfg, parts = load_parts(run_dir, pretrained, shield)
-    if cfg.platoon.cavs:
-        from jaxplatoon.multi.evaluate import trained_policy as multi_policy
+    return cfg, policy_of(cfg, parts)
 
-        return cfg, multi_policy(parts, cfg)
-    return cfg, trained_policy(parts, cfg)
+
+def policy_of(cfg, parts):
+    """The trained policy of ``parts`` (a runner, or its agent and SI state) under ``cfg``:
+    :func:`jaxplatoon.ppo.trained_policy`, or with several CAVs
+    :func:`jaxplatoon.multi.evaluate.trained_policy`."""
+    if cfg.platoon.cavs:
+        from jaxplatoon.multi.evaluate import trained_policy
+    else:
+        from jaxplatoon.ppo.policy import trained_policy
+    return trained_policy(parts, cfg)
 
 
 def load_parts(run_dir=None, pretrained=None, shield=None):

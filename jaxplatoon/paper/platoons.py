@@ -23,6 +23,7 @@ from jaxplatoon.controllers import car_following
 from jaxplatoon.io import markdown_table
 from jaxplatoon.multi import evaluate as multi_eval
 from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.trained import policy_of
 
 CAV_SETS = ((2,), (2, 6), (2, 5, 8), (1, 3, 5, 7, 9))
 LEARNERS = ("ppo", "safe_rl_si")
@@ -48,15 +49,6 @@ def label(cavs: tuple) -> str:
     return ",".join(str(c) for c in cavs)
 
 
-def _policy(config: TrainConfig, member):
-    """The trained policy of one seed's runner: multi-agent, or the paper's for one CAV."""
-    if config.platoon.cavs:
-        return multi_eval.trained_policy(member, config)
-    from jaxplatoon.ppo.policy import trained_policy
-
-    return trained_policy(member, config)
-
-
 def score_seeds(config: TrainConfig | None, runner, platoon, seeds: int, episodes: int):
     """Every seed of ``runner`` (a leading seed axis; None and ``config`` None: the
     all-human platoon) on :func:`jaxplatoon.multi.evaluate.episodes`, one compiled
@@ -65,7 +57,7 @@ def score_seeds(config: TrainConfig | None, runner, platoon, seeds: int, episode
     keys, params, cases = multi_eval.episodes(platoon, jax.random.key(1234), episodes)
 
     def one(member):
-        policy = car_following if config is None else _policy(config, member)
+        policy = car_following if config is None else policy_of(config, member)
         return multi_eval.run_episodes(policy, keys, params)
 
     if runner is None:  # one program, the same for every seed
@@ -106,7 +98,7 @@ def min_norms(config: TrainConfig | None, runner, platoon, seeds: int, search, s
         prob = falsify.problem(car_following, base, platoon, space, steps)
     else:
         prob = falsify.problem(
-            lambda parts: _policy(config, parts), base, platoon, space, steps,
+            lambda parts: policy_of(config, parts), base, platoon, space, steps,
             args=PolicyParts(runner.agent, runner.si_state), members=seeds,
         )  # fmt: skip
     vehicles = leaders(platoon)

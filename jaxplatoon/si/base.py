@@ -42,8 +42,11 @@ def positions(n: int, cav) -> tuple[int, ...]:
     followers up to the next CAV, one model per identified driver."""
     if isinstance(cav, int):
         return tuple(j for j in (cav - 1, *range(cav + 1, n)) if j >= 1)
-    ends = (*cav[1:], n)
-    need = {j for c, e in zip(cav, ends, strict=True) for j in (c - 1, *range(c + 1, e))}
+    from jaxplatoon.config import sub_platoon_spans
+
+    # each sub-platoon's leader and followers (first .. end - 1 but its CAV, first + 1)
+    spans = sub_platoon_spans(n, cav)
+    need = {j for first, e in spans for j in range(first, e) if j != first + 1}
     return tuple(sorted(j for j in need if j >= 1 and j not in cav))
 
 
