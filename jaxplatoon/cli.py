@@ -79,11 +79,12 @@ def _mesh(make):
     return mesh
 
 
-def _launch(args, run_dir: Path, what: str, table: str, headline: str, make_mesh, run) -> int:
+def _launch(args, run_dir: Path, what: str, table: str, headline: str, make_mesh, run,
+            config=None) -> int:  # fmt: skip
     """Print a complete run's ``table`` instead of training it again; else the headline,
     the devices of ``make_mesh()`` (None: one), then ``run(mesh, progress=, report=,
-    finish=)``."""
-    from jaxplatoon.runs import finish_run
+    finish=)``, the evaluation of ``config`` (where given) compiling meanwhile."""
+    from jaxplatoon.runs import finish_run, prepare_finish
 
     if (run_dir / "status.json").exists():
         print(f"{run_dir} is complete (delete it or give --run-dir to {what} again):")
@@ -92,6 +93,8 @@ def _launch(args, run_dir: Path, what: str, table: str, headline: str, make_mesh
         return 0
     print(headline)
     mesh = _mesh(make_mesh)
+    if config is not None:
+        prepare_finish(config)
     print("compiling (the first chunk includes jit compilation) ...", flush=True)
     run(mesh, progress=_print_progress, report=_say, finish=finish_run)
     print(f"done: {run_dir}")
@@ -145,6 +148,7 @@ def _train(args) -> int:
         lambda mesh, **io: train_run(
             cfg, run_dir, seed=args.seed, mesh=mesh, tensorboard=args.tensorboard, **io
         ),
+        config=cfg,
     )  # fmt: skip
 
 
@@ -237,9 +241,11 @@ def _evaluate(args) -> int:
 
     from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.controllers import car_following
-    from jaxplatoon.evaluation import eval_markdown, evaluate_controllers
+    from jaxplatoon.evaluation import WithParts, eval_markdown, evaluate_controllers
+    from jaxplatoon.ppo.policy import policy_of_parts
+    from jaxplatoon.trained import load_parts, policy_of
 
-    trained = from_args(args)
+    trained = from_args(args, load=load_parts)
     if trained is None:
         if args.controller not in BUILTIN:
             return _error(
@@ -247,8 +253,11 @@ def _evaluate(args) -> int:
                 "(or give --run-dir or --pretrained)"
             )
         controllers, platoon = {args.controller: args.controller}, PlatoonConfig()
-    else:
-        cfg, policy = trained
+    else:  # one program per configuration: the run's arrays are its arguments
+        cfg, parts = trained
+        policy = (
+            policy_of(cfg, parts) if cfg.platoon.cavs else WithParts(policy_of_parts(cfg), parts)
+        )
         controllers = {cfg.controller: policy, "car_following": "car_following"}
         platoon = cfg.platoon
     platoon = with_barrier(platoon, args)  # a run's controller behind another barrier

@@ -8,13 +8,17 @@ the same way.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from jaxplatoon import collisions, env
 from jaxplatoon.config import PlatoonConfig, require_one_cav
 from jaxplatoon.io import markdown_table
-from jaxplatoon.rollout import simulate
+from jaxplatoon.rollout import compiled_simulation, simulate
 from jaxplatoon.safety import row_names
 from jaxplatoon.scenarios import Disturbance, case_studies, describe
 
@@ -26,13 +30,30 @@ def scenario_suite() -> dict[str, Disturbance]:
     return {describe(d): d for d in case_studies().values()}
 
 
-def evaluate_controllers(
-    controllers: dict, platoon: PlatoonConfig, key, num_platoons=64, scenarios=None
-):
-    """Metrics of each controller on the training scenario and on each scenario of
-    ``scenarios`` (default :func:`scenario_suite`): per controller one vmapped call (one
-    compilation), ``num_platoons`` platoons of the training scenario then one platoon per
-    scenario, each with the key it would get simulated on its own."""
+class WithParts(NamedTuple):
+    """A controller whose arrays are arguments of its compiled evaluation, not constants in
+    it: ``make(parts)`` is the policy (e.g. ``partial(trained_policy, config=cfg)`` and a
+    run's :class:`~jaxplatoon.ppo.PolicyParts`). Every run of one configuration is then
+    evaluated by one program, compiled once (and ahead, :func:`compile_ahead`); a policy
+    that closes over its weights compiles a program of its own for each run."""
+
+    make: Callable
+    parts: object
+
+
+@functools.lru_cache(maxsize=32)
+def _with_parts(make):
+    """The jitted batched rollout's metrics of ``make(parts)``, one per ``make``."""
+
+    def run(parts, params, keys):
+        return simulate(make(parts), params, keys, batched_params=True)[1]
+
+    return jax.jit(run)
+
+
+def _inputs(platoon: PlatoonConfig, key, num_platoons: int, scenarios):
+    """The batch :func:`evaluate_controllers` simulates: ``(params, keys, B, scenarios)``,
+    ``num_platoons`` platoons of the training scenario then one per scenario."""
     require_one_cav(platoon, "evaluate_controllers")
     scenarios = scenario_suite() if scenarios is None else scenarios
     base = env.make_params(platoon.replace(heterogeneous=False))
@@ -44,10 +65,49 @@ def evaluate_controllers(
         env.scenario_batch(base, dists),
     )
     keys = jnp.concatenate([jax.random.split(key, B), jax.random.split(key, S)])
+    return params, keys, B, scenarios
+
+
+def _program(controller, params):
+    """``(jitted program, its leading arguments)`` that simulate ``controller`` on the
+    batch: ``program(*leading, params, keys)`` for a :class:`WithParts`, else
+    ``program(keys, params)`` (:func:`jaxplatoon.simulate`'s own)."""
+    if isinstance(controller, WithParts):
+        return _with_parts(controller.make), (controller.parts,)
+    return compiled_simulation(controller, int(params.episode_steps), True), ()
+
+
+def _simulated(controller, params, keys) -> dict:
+    program, leading = _program(controller, params)
+    if leading:
+        return program(*leading, params, keys)
+    return program(keys, params)[1]
+
+
+def compile_ahead(controllers: dict, platoon: PlatoonConfig, key, num_platoons=64, scenarios=None):
+    """Compile the programs :func:`evaluate_controllers` will run for ``controllers`` with
+    these arguments, without running them (a :class:`WithParts`'s parts may be abstract:
+    ``jax.ShapeDtypeStruct`` leaves): the later evaluation finds them compiled."""
+    params, keys, _, _ = _inputs(platoon, key, num_platoons, scenarios)
+    for controller in controllers.values():
+        program, leading = _program(controller, params)
+        args = (*leading, params, keys) if leading else (keys, params)
+        program.lower(*args).compile()
+
+
+def evaluate_controllers(
+    controllers: dict, platoon: PlatoonConfig, key, num_platoons=64, scenarios=None
+):
+    """Metrics of each controller on the training scenario and on each scenario of
+    ``scenarios`` (default :func:`scenario_suite`): per controller one vmapped call (one
+    compilation), ``num_platoons`` platoons of the training scenario then one platoon per
+    scenario, each with the key it would get simulated on its own. A controller is what
+    :func:`jaxplatoon.simulate` takes, or a :class:`WithParts`."""
+    params, keys, B, scenarios = _inputs(platoon, key, num_platoons, scenarios)
     out = {}
     for name, pol in controllers.items():
+        both = _simulated(pol, params, keys)
         res = {}
-        _, both = simulate(pol, params, keys, batched_params=True)
         m = jax.tree.map(lambda x: x[:B], both)
         res["training scenario"] = {
             "mean_return": float(m["return"].mean()),

@@ -165,7 +165,7 @@ def simulate(
         keys = key
     else:
         keys = jax.random.split(key, 1 if num_platoons is None else num_platoons)
-    return _compiled(controller, T, batched_params)(keys, params)
+    return compiled_simulation(controller, T, batched_params)(keys, params)
 
 
 @functools.lru_cache(maxsize=128)
@@ -183,7 +183,7 @@ def _build(controller, T: int, batched_params: bool):
     return jax.jit(jax.vmap(one, in_axes=(0, 0 if batched_params else None)))
 
 
-def _compiled(controller, T: int, batched_params: bool):
+def compiled_simulation(controller, T: int, batched_params: bool):
     """The jitted batched rollout of ``controller``, built once per (controller, T, batched)
     so that calling :func:`simulate` again with the same controller does not retrace."""
     try:

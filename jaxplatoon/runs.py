@@ -10,11 +10,39 @@ from pathlib import Path
 
 import jax
 
-from jaxplatoon.evaluation import eval_markdown, evaluate_controllers
+from jaxplatoon import background
+from jaxplatoon.evaluation import WithParts, compile_ahead, eval_markdown, evaluate_controllers
 from jaxplatoon.figures import training_curve
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.ppo.policy import trained_policy
+from jaxplatoon.ppo.policy import PolicyParts, policy_of_parts
+
+EVAL_KEY = 1234  # the evaluation's key: every run is evaluated on the same platoons
+_AHEAD: dict = {}  # config -> the Future of its evaluation compiled ahead (prepare_finish)
+
+
+def _controllers(config: TrainConfig, parts) -> dict:
+    """What :func:`finish_run` evaluates: the trained controller beside car-following."""
+    return {config.controller: WithParts(policy_of_parts(config), parts),
+            "car_following": "car_following"}  # fmt: skip
+
+
+def prepare_finish(config: TrainConfig) -> None:
+    """Start compiling :func:`finish_run`'s evaluation of ``config`` on a background thread
+    (:mod:`jaxplatoon.background`), while the run compiles its trainer and trains; the
+    evaluation then finds its programs compiled. Nothing to do for several CAVs."""
+    if config.platoon.cavs or config in _AHEAD:
+        return
+
+    def ahead():
+        from jaxplatoon.ppo.train import make_trainer
+
+        runner = jax.eval_shape(make_trainer(config)[0], jax.random.key(0))
+        plain = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)  # noqa: E731 - host arrays
+        parts = jax.tree.map(plain, PolicyParts(runner.agent, runner.si_state))
+        compile_ahead(_controllers(config, parts), config.platoon, jax.random.key(EVAL_KEY))
+
+    _AHEAD[config] = background.start(ahead)
 
 
 def finish_run(config: TrainConfig, runner, rows, run_dir, report=print) -> dict:
@@ -28,10 +56,12 @@ def finish_run(config: TrainConfig, runner, rows, run_dir, report=print) -> dict
 
         ev, md = evaluate_run(config, runner)
     else:
+        ahead = _AHEAD.pop(config, None)
+        if ahead is not None:  # compiled ahead, or it failed: then the evaluation compiles
+            ahead.exception()
+        parts = PolicyParts(runner.agent, runner.si_state)
         ev = evaluate_controllers(
-            {config.controller: trained_policy(runner, config), "car_following": "car_following"},
-            config.platoon,
-            jax.random.key(1234),
+            _controllers(config, parts), config.platoon, jax.random.key(EVAL_KEY)
         )
         md = eval_markdown(ev)
     atomic_write_text(run_dir / "eval.json", json.dumps(ev, indent=2))

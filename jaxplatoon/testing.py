@@ -1,8 +1,10 @@
-"""Random CBF-QP instances for tests and benchmarks: plausible and adversarial states."""
+"""Random CBF-QP instances for tests and benchmarks: plausible and adversarial states; and
+the programs a call compiles (:func:`compiled_names`)."""
 
 from __future__ import annotations
 
 import jax
+import jax.monitoring
 import jax.numpy as jnp
 
 from jaxplatoon import cbf
@@ -193,3 +195,20 @@ def event_scalars(run_dir) -> tuple[dict, dict]:
             for k, v in data.session_start_info.hparams.items():
                 hparams[k] = getattr(v, v.WhichOneof("kind"))
     return scalars, hparams
+
+
+def compiled_names(fn) -> list[str]:
+    """The names (``jit(name)``) of the programs compiled, or read from the persistent
+    compilation cache, while ``fn()`` runs: one per program JAX did not already hold."""
+    names = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            names.append(kw.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        fn()
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    return names

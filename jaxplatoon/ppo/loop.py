@@ -33,11 +33,12 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from jaxplatoon import background
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.checkpoint import Checkpoints, saved_steps
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.memory import preflight
-from jaxplatoon.ppo.sharding import abstract_on, fetch, place
+from jaxplatoon.ppo.sharding import abstract_on, fetch, place, uncommitted
 from jaxplatoon.ppo.train import make_chunk
 
 # how the members of a several-member job are batched (see the module docstring)
@@ -153,11 +154,12 @@ def read_rows(path: Path, upto: int) -> list[dict]:
 def restore_or_init(ckpts: Checkpoints, abstract, init, metrics_path: Path, total: int, report):
     """``(updates done, runner, metric rows)`` to go on from: the newest checkpoint that
     restores (damaged newer ones set aside) with the rows of ``metrics_path`` up to it, or
-    ``init()`` with none. ``abstract`` is the runner's structure (``jax.eval_shape``)."""
+    ``init()`` (a compiled program's call) with none. ``abstract`` is the runner's
+    structure (``jax.eval_shape``)."""
     done, restored = ckpts.restore_newest(abstract, report)
     ckpts.set_aside(done, report)
     if restored is None:
-        return 0, jax.jit(init)(), []
+        return 0, init(), []
     report(f"resumed {metrics_path.parent} at update {done}/{total}")
     return done, restored, read_rows(metrics_path, done)
 
@@ -209,8 +211,8 @@ def progress_row(rows, new_rows, done: int, config: TrainConfig, members, second
 def _placed(job: Job, mesh):
     """``(abstract runner, runner -> placed runner)`` for ``job`` on ``mesh``."""
     abstract = jax.eval_shape(job.init)
-    if mesh is None:
-        return abstract, abstract, lambda r: r
+    if mesh is None:  # a restored runner as the program was compiled for (uncommitted)
+        return abstract, abstract, uncommitted
     shardings = job.shardings(abstract, mesh)
     return abstract, abstract_on(abstract, shardings), lambda r: place(r, shardings)
 
@@ -238,7 +240,12 @@ def run_loop(
     chunk = job.chunk if job.chunk is not None else make_chunk(job.update, size)
     run_chunk = jax.jit(chunk)
     abstract, placed, put = _placed(job, mesh)
-    if max(saved_steps(run_dir / "checkpoints"), default=0) < total:
+    saved = saved_steps(run_dir / "checkpoints")
+    init = jax.jit(job.init)
+    if not saved:  # the initial state compiles beside the chunk (jaxplatoon.background)
+        init_ahead = background.start(lambda: init.lower().compile())
+        init = lambda: init_ahead.result()()  # noqa: E731
+    if max(saved, default=0) < total:
         preflight(run_chunk, placed, size, job.what, report, mesh)
     main = jax.process_index() == 0  # with several processes, one writes the files
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -246,7 +253,7 @@ def run_loop(
         job.write_spec(run_dir)
     ckpts = Checkpoints(run_dir / "checkpoints")
     metrics_path = run_dir / "metrics.jsonl"
-    done, runner, rows = restore_or_init(ckpts, abstract, job.init, metrics_path, total, report)
+    done, runner, rows = restore_or_init(ckpts, abstract, init, metrics_path, total, report)
     runner = put(runner)
     events = events if main else None
     if events is not None:

@@ -4,6 +4,7 @@ identifying online, :mod:`jaxplatoon.sumo`)."""
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -41,6 +42,14 @@ def trained_policy(runner, config: TrainConfig):
         return act(si_state, key, obs, state, env_params)
 
     return policy
+
+
+@functools.lru_cache(maxsize=32)
+def policy_of_parts(config: TrainConfig):
+    """``parts -> trained_policy(parts, config)``, one object per config: with
+    :class:`jaxplatoon.evaluation.WithParts` every run of the config is evaluated by one
+    compiled program, its arrays arguments rather than constants."""
+    return functools.partial(trained_policy, config=config)
 
 
 def identifying_policy(runner, config: TrainConfig):

@@ -113,6 +113,22 @@ def place(tree, shardings):
     return jax.tree.map(one, tree, _per_leaf(tree, shardings))
 
 
+def uncommitted(tree):
+    """``tree``'s values as arrays on the default device that are not committed to it, like
+    the outputs of a program given no committed arguments. A checkpoint restores its arrays
+    committed to their device, and a committed argument is a program's own sharding: without
+    this, the first chunk of a resumed one-device run compiled the chunk again (the
+    preflight compiled it for uncommitted arguments). PRNG keys travel as their key data."""
+
+    def one(x):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            impl = jax.random.key_impl(x)
+            return jax.random.wrap_key_data(one(jax.random.key_data(x)), impl=impl)
+        return jax.numpy.asarray(np.asarray(x))
+
+    return jax.tree.map(one, tree)
+
+
 def fetch(tree):
     """``tree`` as host NumPy values on every process: ``jax.device_get`` where this process
     holds every shard, else gathered from all processes."""

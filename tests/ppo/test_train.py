@@ -24,7 +24,7 @@ from jaxplatoon.ppo import (
 from jaxplatoon.ppo import train as ppo_train
 from jaxplatoon.ppo.checkpoint import load_run
 from jaxplatoon.ppo.run import train_run
-from jaxplatoon.testing import event_scalars
+from jaxplatoon.testing import compiled_names, event_scalars
 
 SMALL = TrainConfig(
     num_envs=16,
@@ -258,7 +258,13 @@ def test_resume_equals_uninterrupted(tmp_path):
     )
     assert len(rows_part) == 2
     assert not (tmp_path / "part" / "status.json").exists()
-    resumed, rows = train_run(cfg, tmp_path / "part", seed=7, report=lambda s: None)
+    out = {}
+    names = compiled_names(
+        lambda: out.update(run=train_run(cfg, tmp_path / "part", seed=7, report=lambda s: None))
+    )
+    resumed, rows = out["run"]
+    # the restored runner is what the preflight compiled the chunk for: compiled once
+    assert names.count("jit(chunk)") == 1, names
     assert _leaves_equal(full.agent, resumed.agent)
     assert _leaves_equal(full.si_state, resumed.si_state)
     assert rows == rows_full
