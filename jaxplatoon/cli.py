@@ -29,7 +29,7 @@ from jaxplatoon.cli_options import (
 from jaxplatoon.cli_options import train_config as _config
 from jaxplatoon.controllers import BUILTIN, SHIELDS
 from jaxplatoon.ppo.config import TrainConfig
-from jaxplatoon.trained import add_trained_options, from_args, load_trained
+from jaxplatoon.trained import add_trained_options, load_trained, parts_from_args
 
 
 class _Parser(argparse.ArgumentParser):
@@ -220,6 +220,7 @@ def _sweep(args) -> int:
         lambda mesh, **io: sweep_run(
             sweep, run_dir, mesh=mesh, tensorboard=args.tensorboard, **io
         ),
+        config=None if sweep.names else cfg,  # seeds only: the best member's is the base's
     )  # fmt: skip
 
 
@@ -242,10 +243,8 @@ def _evaluate(args) -> int:
     from jaxplatoon.config import PlatoonConfig
     from jaxplatoon.controllers import car_following
     from jaxplatoon.evaluation import WithParts, eval_markdown, evaluate_controllers
-    from jaxplatoon.ppo.policy import policy_of_parts
-    from jaxplatoon.trained import load_parts, policy_of
 
-    trained = from_args(args, load=load_parts)
+    trained = parts_from_args(args)
     if trained is None:
         if args.controller not in BUILTIN:
             return _error(
@@ -254,10 +253,8 @@ def _evaluate(args) -> int:
             )
         controllers, platoon = {args.controller: args.controller}, PlatoonConfig()
     else:  # one program per configuration: the run's arrays are its arguments
-        cfg, parts = trained
-        policy = (
-            policy_of(cfg, parts) if cfg.platoon.cavs else WithParts(policy_of_parts(cfg), parts)
-        )
+        cfg, make, parts = trained
+        policy = make(parts) if cfg.platoon.cavs else WithParts(make, parts)
         controllers = {cfg.controller: policy, "car_following": "car_following"}
         platoon = cfg.platoon
     platoon = with_barrier(platoon, args)  # a run's controller behind another barrier
@@ -395,7 +392,7 @@ def _falsify(args) -> int:
     if args.controller is None or args.controller in SHIELDS:
         if args.layer is not None:
             return _error("--layer applies to a built-in --controller (a run has its own)")
-        cfg, policy = from_args(args)
+        cfg, policy, parts = parts_from_args(args)  # the parts: the search's arguments
         platoon, title = with_barrier(cfg.platoon, args), CONTROLLERS[cfg.controller].label
         if platoon.barrier != cfg.platoon.barrier:
             title += f" with the {platoon.barrier} barrier"
@@ -410,9 +407,9 @@ def _falsify(args) -> int:
         if args.layer is not None:
             policy = _layered(args.controller, args.layer, platoon)
             title += f" behind the safety layer ({args.layer} estimate)"
-        out = Path(args.out or f"runs/falsify_{args.controller}")
+        out, parts = Path(args.out or f"runs/falsify_{args.controller}"), None
     params = env.make_params(platoon.replace(heterogeneous=False))
-    prob = falsify.problem(policy, params, platoon, steps=args.steps)
+    prob = falsify.problem(policy, params, platoon, steps=args.steps, args=parts)
     print(f"falsifying {title}: {args.budget} episodes per objective and searcher "
           f"({', '.join(args.searchers)}); output {out}", flush=True)  # fmt: skip
     result, traces = falsify.falsify(

@@ -16,6 +16,7 @@ from jaxplatoon.figures import training_curve
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.policy import PolicyParts, policy_of_parts
+from jaxplatoon.ppo.sharding import uncommitted
 
 EVAL_KEY = 1234  # the evaluation's key: every run is evaluated on the same platoons
 _AHEAD: dict = {}  # config -> the Future of its evaluation compiled ahead (prepare_finish)
@@ -29,8 +30,8 @@ def _controllers(config: TrainConfig, parts) -> dict:
 
 def prepare_finish(config: TrainConfig) -> None:
     """Start compiling :func:`finish_run`'s evaluation of ``config`` on a background thread
-    (:mod:`jaxplatoon.background`), while the run compiles its trainer and trains; the
-    evaluation then finds its programs compiled. Nothing to do for several CAVs."""
+    (:mod:`jaxplatoon.background`) while the run trains, once its trainer is compiled;
+    the evaluation then finds its programs compiled. Nothing to do for several CAVs."""
     if config.platoon.cavs or config in _AHEAD:
         return
 
@@ -42,7 +43,7 @@ def prepare_finish(config: TrainConfig) -> None:
         parts = jax.tree.map(plain, PolicyParts(runner.agent, runner.si_state))
         compile_ahead(_controllers(config, parts), config.platoon, jax.random.key(EVAL_KEY))
 
-    _AHEAD[config] = background.start(ahead)
+    _AHEAD[config] = background.after_release(ahead)  # once the trainer is compiled
 
 
 def finish_run(config: TrainConfig, runner, rows, run_dir, report=print) -> dict:
@@ -58,8 +59,11 @@ def finish_run(config: TrainConfig, runner, rows, run_dir, report=print) -> dict
     else:
         ahead = _AHEAD.pop(config, None)
         if ahead is not None:  # compiled ahead, or it failed: then the evaluation compiles
+            background.release()  # (started already, unless the run trained nothing)
             ahead.exception()
-        parts = PolicyParts(runner.agent, runner.si_state)
+        # uncommitted, as the program was compiled ahead for (a sweep's member is a slice
+        # of its runner, committed to the devices it was split over)
+        parts = uncommitted(PolicyParts(runner.agent, runner.si_state))
         ev = evaluate_controllers(
             _controllers(config, parts), config.platoon, jax.random.key(EVAL_KEY)
         )

@@ -4,6 +4,7 @@ behind the safety layer where ``--controller`` names a shield."""
 
 from __future__ import annotations
 
+import functools
 import sys
 
 from jaxplatoon.controllers import SHIELDS
@@ -36,6 +37,21 @@ def from_args(args, load=None):
     if shield is not None:
         raise ValueError(f"{shield} shields a trained actor: give --run-dir or --pretrained")
     return None
+
+
+def parts_from_args(args):
+    """:func:`from_args` with the arrays apart: ``(config, make, parts)``, ``make(parts)``
+    the policy, so that the programs that run it take ``parts`` as arguments (one program
+    per configuration, not one per run, :class:`jaxplatoon.evaluation.WithParts`)."""
+    got = from_args(args, load=load_parts)
+    if got is None:
+        return None
+    cfg, parts = got
+    if cfg.platoon.cavs:
+        return cfg, functools.partial(policy_of, cfg), parts
+    from jaxplatoon.ppo.policy import policy_of_parts
+
+    return cfg, policy_of_parts(cfg), parts
 
 
 def load_trained(run_dir=None, pretrained=None, shield=None):

@@ -23,6 +23,14 @@ def test_the_background_hands_back_the_result_or_the_exception():
     assert background.start(lambda a, b=0: a + b, 2, b=3).result(timeout=60) == 5
     with pytest.raises(ZeroDivisionError):
         background.start(lambda: 1 / 0).result(timeout=60)
+    # held work starts at the release, not before
+    ran = []
+    held = background.after_release(lambda: ran.append(1) or "ran")
+    assert not held.done() and ran == []
+    background.release()
+    assert held.result(timeout=60) == "ran" and ran == [1]
+    background.release()  # nothing waits: nothing happens
+    assert ran == [1]
 
 
 def test_a_runs_evaluation_is_one_program_per_configuration_compiled_ahead():

@@ -247,6 +247,7 @@ def run_loop(
         init = lambda: init_ahead.result()()  # noqa: E731
     if max(saved, default=0) < total:
         preflight(run_chunk, placed, size, job.what, report, mesh)
+    background.release()  # what waits for the trainer's compile (jaxplatoon.runs)
     main = jax.process_index() == 0  # with several processes, one writes the files
     run_dir.mkdir(parents=True, exist_ok=True)
     if main:
