@@ -44,23 +44,9 @@ def _error(message: str) -> int:
 
 
 def _print_progress(update: int, row: dict) -> None:
-    """One line per chunk (:func:`jaxplatoon.ppo.loop.progress_row`); with several members
-    the return is their mean and the best one's, the rates are over all of them."""
+    from jaxplatoon.ppo.loop import progress_line
 
-    def num(x):
-        return f"{'-':>9}" if x is None else f"{x:9.1f}"
-
-    ret = f"return {num(row['mean_return'])}"
-    if row["members"] > 1:
-        ret = f"return mean {num(row['mean_return'])} best {num(row['best_return'])}"
-    print(
-        f"update {update:4d}/{row['num_updates']}  steps {row['env_steps']:8d}  "
-        f"episodes {row['episodes']:5d}  {ret}  "
-        f"collisions {row['collisions']:3d}  infeasible {row['infeasible']:3d}  "
-        f"{row['steps_per_s_chunk']:8.0f} steps/s (chunk)  "
-        f"{row['steps_per_s_run']:8.0f} steps/s (run)",
-        flush=True,
-    )
+    print(progress_line(update, row), flush=True)
 
 
 def _say(message) -> None:

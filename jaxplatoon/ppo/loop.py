@@ -208,6 +208,25 @@ def progress_row(rows, new_rows, done: int, config: TrainConfig, members, second
     }
 
 
+def progress_line(update: int, row: dict) -> str:
+    """One line per chunk of :func:`progress_row` (the CLI's); with several members the
+    return is their mean and the best one's, the rates are over all of them."""
+
+    def num(x):
+        return f"{'-':>9}" if x is None else f"{x:9.1f}"
+
+    ret = f"return {num(row['mean_return'])}"
+    if row["members"] > 1:
+        ret = f"return mean {num(row['mean_return'])} best {num(row['best_return'])}"
+    return (
+        f"update {update:4d}/{row['num_updates']}  steps {row['env_steps']:8d}  "
+        f"episodes {row['episodes']:5d}  {ret}  "
+        f"collisions {row['collisions']:3d}  infeasible {row['infeasible']:3d}  "
+        f"{row['steps_per_s_chunk']:8.0f} steps/s (chunk)  "
+        f"{row['steps_per_s_run']:8.0f} steps/s (run)"
+    )
+
+
 def _placed(job: Job, mesh):
     """``(abstract runner, runner -> placed runner)`` for ``job`` on ``mesh``."""
     abstract = jax.eval_shape(job.init)
