@@ -20,6 +20,7 @@ import jax
 from jaxplatoon.config import config_from_dict, config_to_dict
 from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.config import TrainConfig
+from jaxplatoon.ppo.sharding import uncommitted
 
 MAX_TO_KEEP = 5
 
@@ -71,8 +72,10 @@ class Checkpoints:
 
     def restore(self, step: int, like):
         """The runner saved at ``step``, whole on this process's first device (whatever
-        devices or processes wrote it); ``like`` gives its structure, shapes and dtypes: a
-        runner, or an abstract one from ``jax.eval_shape`` (nothing is computed)."""
+        devices or processes wrote it) and not committed to it, as a fresh runner is
+        (:func:`~jaxplatoon.ppo.sharding.uncommitted`: a program compiled for the fresh one
+        takes it); ``like`` gives its structure, shapes and dtypes: a runner, or an
+        abstract one from ``jax.eval_shape`` (nothing is computed)."""
         here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
 
         def target(x):  # onto this process's first device, whoever wrote the shards
@@ -82,7 +85,7 @@ class Checkpoints:
             lambda x: target(x) if hasattr(x, "shape") else x, jax.eval_shape(_key_data, like)
         )
         saved = self._mgr.restore(step, args=self._ocp.args.StandardRestore(abstract))
-        return _key_wrap(saved, like)
+        return uncommitted(_key_wrap(saved, like))
 
     def restore_newest(self, like, report=print):
         """``(step, runner)`` from the newest checkpoint that restores, or ``(0, None)``.

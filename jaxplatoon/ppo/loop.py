@@ -38,7 +38,7 @@ from jaxplatoon.io import atomic_write_text
 from jaxplatoon.ppo.checkpoint import Checkpoints, saved_steps
 from jaxplatoon.ppo.config import TrainConfig
 from jaxplatoon.ppo.memory import preflight
-from jaxplatoon.ppo.sharding import abstract_on, fetch, place, uncommitted
+from jaxplatoon.ppo.sharding import abstract_on, fetch, place
 from jaxplatoon.ppo.train import make_chunk
 
 # how the members of a several-member job are batched (see the module docstring)
@@ -230,8 +230,8 @@ def progress_line(update: int, row: dict) -> str:
 def _placed(job: Job, mesh):
     """``(abstract runner, runner -> placed runner)`` for ``job`` on ``mesh``."""
     abstract = jax.eval_shape(job.init)
-    if mesh is None:  # a restored runner as the program was compiled for (uncommitted)
-        return abstract, abstract, uncommitted
+    if mesh is None:
+        return abstract, abstract, lambda r: r
     shardings = job.shardings(abstract, mesh)
     return abstract, abstract_on(abstract, shardings), lambda r: place(r, shardings)
 

@@ -115,10 +115,10 @@ def place(tree, shardings):
 
 def uncommitted(tree):
     """``tree``'s values as arrays on the default device that are not committed to it, like
-    the outputs of a program given no committed arguments. A checkpoint restores its arrays
-    committed to their device, and a committed argument is a program's own sharding: without
-    this, the first chunk of a resumed one-device run compiled the chunk again (the
-    preflight compiled it for uncommitted arguments). PRNG keys travel as their key data."""
+    the outputs of a program given no committed arguments. A committed argument is a
+    program's own sharding: a restored checkpoint (committed, as orbax gives it) made the
+    first chunk of a resumed one-device run compile the chunk again, the preflight having
+    compiled it for uncommitted arguments. PRNG keys travel as their key data."""
 
     def one(x):
         if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
