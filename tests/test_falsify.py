@@ -29,6 +29,7 @@ def _as_profile(d, n=5):
     return Profile(jnp.asarray(on), jnp.asarray(values), 1)
 
 
+@pytest.mark.optimised_build  # two programs, one trajectory bit for bit
 @pytest.mark.parametrize("key", ["S1_head_brakes", "S1_hdv1_brakes", "S2_hdv3_surges"])
 def test_a_profile_reproduces_the_papers_disturbance_exactly(key):
     """The paper's case studies are profiles too: HDVs return to their model after the

@@ -94,8 +94,9 @@ def smoke(tmp_path_factory):
 @SMOKE_LIMIT
 def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(smoke):
     """``make reproduce ARGS=--smoke``: every stage at a tiny budget. A reproduction killed
-    in training resumes from its last checkpoint, its seed 1 is ``train --seed 1`` bit for
-    bit, and a second run reuses the trained controllers instead of training them again."""
+    in training resumes from its last checkpoint, and a second run reuses the trained
+    controllers instead of training them again. (Its seeds are ``train --seed i`` bit for
+    bit: the test below, in the optimised build.)"""
     tmp_path, rc, metrics, log = smoke
     log = list(log)
     assert any("resumed" in line and "update 3/6" in line for line in log), log
@@ -146,12 +147,6 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(smoke)
         ret = np.where(m["episodes"] > 0, m["mean_return"], np.nan)
         np.testing.assert_array_equal(ret, metrics["curves"][name]["mean_return"])
         assert jax.tree.leaves(runner.agent)[0].shape[0] == rc.seeds
-        if name == "safe_rl_si":  # seed 1, resumed above, against train --seed 1
-            alone, rows = train_run(cfg, tmp_path / "alone", seed=1, report=lambda s: None)
-            for a, b in zip(_leaves(_member(runner, 1)), _leaves(alone), strict=True):
-                np.testing.assert_array_equal(a, b)
-            for key in ("mean_return", "policy_loss", "min_h_cav", "correction_mean"):
-                np.testing.assert_array_equal(m[key][1], [r[key] for r in rows])
     assert sum("reusing the complete run" in line for line in log) == 3
     assert not any("update" in line and "steps/s" in line for line in log)
     # a run that cannot be trusted (damaged spec) is set aside, kept, and trained again
@@ -163,6 +158,23 @@ def test_smoke_reproduction_writes_every_figure_and_claim_and_reuses_runs(smoke)
     assert len(aside) == 1 and (aside[0] / "metrics.jsonl").exists(), log
     assert any("unreadable sweep.json" in line and "moved it to" in line for line in log), log
     assert (ppo_dir / "status.json").exists() and any("update 6/6" in line for line in log)
+
+
+@pytest.mark.optimised_build  # a sweep's member and a run of its own, bit for bit
+def test_a_reproductions_seed_killed_and_resumed_is_train_seed_bit_for_bit(tmp_path):
+    """The training stage's safe_rl_si seeds at the smoke budget (one sweep, its members one
+    after another), killed after the first chunk and run again: seed 1 is ``train --seed 1``
+    bit for bit, its runner and its rows."""
+    cfg, log = reproduce.SMOKE.train.replace(controller="safe_rl_si"), []
+    run_dir = tmp_path / "safe_rl_si"
+    assert reproduce._train_one(cfg, 2, run_dir, log.append, stop_after_updates=3) is None
+    runner, m = reproduce._train_one(cfg, 2, run_dir, log.append)
+    assert any("resumed" in line and "update 3/6" in line for line in log), log
+    alone, rows = train_run(cfg, tmp_path / "alone", seed=1, report=lambda s: None)
+    for a, b in zip(_leaves(_member(runner, 1)), _leaves(alone), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for key in ("mean_return", "policy_loss", "min_h_cav", "correction_mean"):
+        np.testing.assert_array_equal(m[key][1], [r[key] for r in rows])
 
 
 @IN_SMOKE_GROUP

@@ -163,6 +163,7 @@ def test_gradients_match_finite_differences(polished):
         assert checked >= 5  # a_0, h_0 (x on its bound); a_1, e_1, h_1 (the slack y_1)
 
 
+@pytest.mark.optimised_build  # three programs, one solution bit for bit
 def test_rows_first_batches_equal_vmap_and_nested_vmap():
     """Calling the solver on (p, batch) rows-first arrays, vmapping it over problems (the
     custom batching rule, with an unbatched argument) and vmapping twice give the same
