@@ -23,8 +23,9 @@ last bits, which the tests' tolerances do not see.
 
 A test that asserts two different programs agree bit for bit (a property of the build
 users run, not of the arithmetic) is marked ``optimised_build``: it compiles with the
-optimised build, the compiled-function caches cleared on each change of build. Subprocesses
-a test starts compile the optimised build (this file is not loaded there).
+optimised build, the compiled-function caches cleared on each change of build. A subprocess
+a test starts compiles the optimised build (this file is not loaded there) unless the test
+gives it :data:`QUICK_XLA_FLAGS`.
 """
 
 import inspect
@@ -49,6 +50,8 @@ QUICK_BUILD = {
     "xla_llvm_disable_expensive_passes": True,
 }
 _BUILD = {"quick": True}
+# the same options for a subprocess a test starts, where this file is not loaded
+QUICK_XLA_FLAGS = " ".join(f"--{k}={str(v).lower()}" for k, v in QUICK_BUILD.items())
 
 
 def _use_quick_build_when_asked():
