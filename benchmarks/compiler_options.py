@@ -28,6 +28,12 @@ OPTIONS = {  # name: (XLA_FLAGS, jax_disable_most_optimizations)
     "fusion emitters off": ("--xla_cpu_use_fusion_emitters=false", False),
     "XNNPACK off": ("--xla_cpu_use_xnnpack=false", False),
     "jax_disable_most_optimizations": ("", True),
+    # what the test processes compile (tests/conftest.py QUICK_BUILD)
+    "the tests' quick build": (
+        "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+        " --xla_llvm_disable_expensive_passes=true",
+        False,
+    ),
 }
 
 CHILD = r"""
