@@ -17,7 +17,7 @@ own.
 time, and at test sizes a program runs for milliseconds. So the test processes compile
 every program with :data:`QUICK_BUILD` (XLA's fusion emitters off, backend optimisation
 level 0, LLVM's expensive passes off): the same HLO, lowered with less optimisation. The
-trainer's chunk compiles in half the time and runs about 5x slower, and the suite ends in
+trainer's chunk compiles in half the time and runs 4-5x slower, and the suite ends in
 half the time (the README's "Tests" note). Results differ from the optimised build in the
 last bits, which the tests' tolerances do not see.
 
