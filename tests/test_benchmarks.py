@@ -8,6 +8,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from conftest import QUICK_XLA_FLAGS
 
 from jaxplatoon.ppo import TrainConfig
 from jaxplatoon.ppo import train as T
@@ -17,6 +18,7 @@ report = importlib.import_module("report")  # an import error fails here, never 
 update_profile = importlib.import_module("update_profile")
 compile_profile = importlib.import_module("compile_profile")
 bitwise_digests = importlib.import_module("bitwise_digests")
+compiler_options = importlib.import_module("compiler_options")
 importlib.import_module("platoon_scale")
 importlib.import_module("multi_guarantee")
 importlib.import_module("cooperation")
@@ -96,3 +98,10 @@ def test_the_report_refreshes_its_tables_and_keeps_its_measured_part(tmp_path, m
     assert text.startswith("# Benchmark report\n\nmeasured\n\n## env_throughput\n\nnew")
     assert "old" not in text and text.count("## env_throughput") == 1
     assert text.rstrip().endswith("## platoon_scale\n\nrows")
+
+
+def test_the_compiler_options_benchmark_measures_the_tests_own_quick_build():
+    """Its row "the tests' quick build" is the build tests/conftest.py compiles (flags
+    written out there, since a benchmark must not load the tests' settings)."""
+    flags, disable_most = compiler_options.OPTIONS["the tests' quick build"]
+    assert sorted(flags.split()) == sorted(QUICK_XLA_FLAGS.split()) and not disable_most
