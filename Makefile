@@ -28,7 +28,7 @@ test: $(STAMP) $(SUMO_STAMP)
 
 bench: $(STAMP) $(SUMO_STAMP)
 	$(PY) benchmarks/env_throughput.py
-	@for b in qp_throughput train_throughput memory compile_profile sumo_bridge platoon_scale cooperation; do \
+	@for b in qp_throughput train_throughput memory compile_profile compile_phases sumo_bridge platoon_scale cooperation; do \
 	  if [ -f benchmarks/$$b.py ]; then $(PY) benchmarks/$$b.py || exit 1; fi; done
 	$(PY) benchmarks/report.py
 

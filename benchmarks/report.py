@@ -46,6 +46,7 @@ TABLES = (
     "memory",
     "si_mse",
     "compile_profile",
+    "compile_phases",
     "sumo_bridge",
     "platoon_scale",
     "multi_guarantee",

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 from conftest import QUICK_XLA_FLAGS
 
 from jaxplatoon.ppo import TrainConfig
@@ -17,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 report = importlib.import_module("report")  # an import error fails here, never skips
 update_profile = importlib.import_module("update_profile")
 compile_profile = importlib.import_module("compile_profile")
+compile_phases = importlib.import_module("compile_phases")
 bitwise_digests = importlib.import_module("bitwise_digests")
 compiler_options = importlib.import_module("compiler_options")
 importlib.import_module("platoon_scale")
@@ -66,6 +68,26 @@ def test_compile_profile_programs_trace():
             assert jax.tree.leaves(jax.eval_shape(fn, *args)), name
             names.append(name)
     assert len(names) == len(set(names)) == 3 + 8 + 2
+
+
+def test_compile_phases_are_read_from_the_profile_of_a_compile(tmp_path):
+    """compile_phases: a program compiled under JAX's profiler (its own constant, so the
+    persistent cache cannot serve it) has a positive XLA compile holding its phases; a
+    profile without XLA:CPU's compile event is refused, naming what it holds."""
+    import time
+
+    import jax.numpy as jnp
+
+    unique = float(time.time_ns() % 1_000_003)
+    lowered = jax.jit(lambda x: jnp.sin(x) * unique + jnp.cos(x) ** 2).lower(jnp.ones(8))
+    with jax.profiler.trace(str(tmp_path)):
+        lowered.compile()
+    ph = compile_phases.phases(compile_phases.profile_events(tmp_path))
+    assert set(ph) == set(compile_phases.PHASES) and ph["XLA compile s"] > 0
+    assert 0 < ph["HLO passes s"] + ph["kernel codegen wall s"] <= ph["XLA compile s"]
+    assert isinstance(ph["fusion kernels"], int) and ph["fusion kernels"] >= 0
+    with pytest.raises(RuntimeError, match="no 'PjRtCpuClient::Compile' event.*'ThunkX'"):
+        compile_phases.phases([("ThunkX", 1.0)])
 
 
 def test_digest_differences_are_measured_per_kind_of_leaf():
