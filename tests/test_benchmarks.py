@@ -1,6 +1,8 @@
 """The benchmarks call trainer internals (``env_step``, ``sgd_epochs``, ...) that tests do
 not pin; here their programs are traced against the library as it is, at a tiny size and
-without compiling, so a changed signature fails here rather than in ``make bench``."""
+without compiling, so a changed signature fails here rather than in ``make bench``. The
+benchmarks' own readers (digest differences, XLA's compile phases) are checked on small
+inputs."""
 
 import importlib
 import sys
@@ -71,15 +73,16 @@ def test_compile_profile_programs_trace():
 
 
 def test_compile_phases_are_read_from_the_profile_of_a_compile(tmp_path):
-    """compile_phases: a program compiled under JAX's profiler (its own constant, so the
-    persistent cache cannot serve it) has a positive XLA compile holding its phases; a
-    profile without XLA:CPU's compile event is refused, naming what it holds."""
-    import time
+    """compile_phases: a program compiled under JAX's profiler (a random constant of 30
+    bits makes it a program of its own, so the persistent cache cannot serve it) has a
+    positive XLA compile holding its phases; a profile without XLA:CPU's compile event is
+    refused, naming what it holds."""
+    import random
 
     import jax.numpy as jnp
 
-    unique = float(time.time_ns() % 1_000_003)
-    lowered = jax.jit(lambda x: jnp.sin(x) * unique + jnp.cos(x) ** 2).lower(jnp.ones(8))
+    k = random.SystemRandom().getrandbits(30)
+    lowered = jax.jit(lambda x: jnp.sin(x.astype(jnp.float32)) + (x * k) % 7).lower(jnp.arange(8))
     with jax.profiler.trace(str(tmp_path)):
         lowered.compile()
     ph = compile_phases.phases(compile_phases.profile_events(tmp_path))
