@@ -25,7 +25,7 @@ A test that asserts two different programs agree bit for bit (a property of the 
 users run, not of the arithmetic) is marked ``optimised_build``: it compiles with the
 optimised build, the compiled-function caches cleared on each change of build. A subprocess
 a test starts compiles the optimised build (this file is not loaded there) unless the test
-gives it :data:`QUICK_XLA_FLAGS`.
+gives it :func:`quick_xla_flags`.
 """
 
 import inspect
@@ -52,6 +52,12 @@ QUICK_BUILD = {
 _BUILD = {"quick": True}
 # the same options for a subprocess a test starts, where this file is not loaded
 QUICK_XLA_FLAGS = " ".join(f"--{k}={str(v).lower()}" for k, v in QUICK_BUILD.items())
+
+
+def quick_xla_flags() -> str:
+    """``XLA_FLAGS`` for a subprocess that compiles the quick build: this process's own
+    flags followed by :data:`QUICK_XLA_FLAGS`."""
+    return f"{os.environ.get('XLA_FLAGS', '')} {QUICK_XLA_FLAGS}"
 
 
 def _use_quick_build_when_asked():

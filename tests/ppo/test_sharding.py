@@ -11,7 +11,7 @@ import sys
 import textwrap
 
 import pytest
-from conftest import QUICK_XLA_FLAGS
+from conftest import quick_xla_flags
 
 SCRIPT = textwrap.dedent(
     """
@@ -135,7 +135,7 @@ def test_two_devices_equal_one_device(script):
     """SCRIPT: the platoons, a vmapped sweep's members and the IPM's lanes split, to float
     tolerance; BITWISE: mapped members (padded) and the SI models split, bit for bit (in
     the optimised build: tests/conftest.py)."""
-    flags = os.environ.get("XLA_FLAGS", "") + (" " + QUICK_XLA_FLAGS if script == "SCRIPT" else "")
+    flags = quick_xla_flags() if script == "SCRIPT" else os.environ.get("XLA_FLAGS", "")
     env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}  # the worker's
     env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=2"
     r = subprocess.run(
@@ -184,7 +184,7 @@ def test_two_processes_train_one_run_equal_to_one_process(tmp_path):
     procs = [
         subprocess.Popen(
             [sys.executable, "-c", MULTI, address, str(i), str(run)],
-            env=dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {QUICK_XLA_FLAGS}"),
+            env=dict(os.environ, XLA_FLAGS=quick_xla_flags()),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
